@@ -1,0 +1,19 @@
+# Source me: the workspace's environment (venv, built packages, loopback-only DDS).
+# Works from bash; does nothing harmful when sourced twice.
+_marcha_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+export MARCHA_ROOT="$_marcha_root"
+# DDS stays on this machine unless the user chose otherwise.
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+if [ -z "${ROS_DISTRO:-}" ] || [ -n "${MARCHA_USE_WHEELS:-}" ]; then
+  # No apt-installed ROS sourced: use the wheels in the workspace's venv.
+  if [ -f "$_marcha_root/.venv/bin/activate" ]; then
+    # shellcheck disable=SC1091
+    . "$_marcha_root/.venv/bin/activate"
+  fi
+fi
+if [ -f "$_marcha_root/install/setup.bash" ]; then
+  # shellcheck disable=SC1091
+  . "$_marcha_root/install/setup.bash"
+fi
+export PATH="$_marcha_root/scripts:$PATH"
+unset _marcha_root

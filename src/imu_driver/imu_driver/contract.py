@@ -1,0 +1,139 @@
+"""The public contract of the marcha graph, as code (see the workspace README).
+
+Segment names, frame ids, topic names, joint names and the joint angle definition
+live here so every package, the simulator and the offline tools share one copy.
+No rclpy or ``*_msgs`` import here.
+
+Anatomical frames (REP-103 body axes): x anterior, y left, z up along the segment,
+defined in the static calibration posture, in which every segment frame is parallel
+to ``world`` (z up, x the subject's forward direction at calibration).
+
+Joint angles (Grood & Suntay 1983, ISB): the rotation of the distal segment in the
+proximal one, ``R = R_world_proximal⁻¹ · R_world_distal``, is decomposed as the
+intrinsic Cardan sequence y-x'-z'': first about the proximal medio-lateral axis
+(flexion/extension), then the floating antero-posterior axis (ab/adduction), last
+the distal long axis (internal/external rotation)::
+
+    R = Ry(a) · Rx(b) · Rz(c)
+
+Clinical signs, all zero in the static calibration posture:
+
+* ``hip_flexion = -a`` (knee forward), ``knee_flexion = +a`` (ankle backward),
+  ``ankle_dorsiflexion = -a`` (toes up);
+* adduction (distal segment towards the midline) and internal rotation are positive
+  on both sides: ``adduction = s·b``, ``rotation = s·c`` with ``s = +1`` on the right
+  and ``-1`` on the left.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+SEGMENTS = ("pelvis", "thigh_r", "shank_r", "foot_r", "thigh_l", "shank_l", "foot_l")
+RIGHT_LEG_SEGMENTS = ("pelvis", "thigh_r", "shank_r", "foot_r")
+WORLD_FRAME = "world"
+
+# Joint: (proximal segment, distal segment) per side.
+JOINTS = ("hip", "knee", "ankle")
+_JOINT_SEGMENTS = {"hip": ("pelvis", "thigh"), "knee": ("thigh", "shank"), "ankle": ("shank", "foot")}
+# Sign of the flexion angle relative to the Cardan 'a' angle about y.
+_FLEXION_SIGN = {"hip": -1.0, "knee": 1.0, "ankle": -1.0}
+_FLEXION_NAME = {"hip": "hip_flexion", "knee": "knee_flexion", "ankle": "ankle_dorsiflexion"}
+SIDES = ("r", "l")
+
+# Topics (relative; each segment's nodes run in namespace /<segment>).
+TOPIC_IMU_RAW = "imu/data_raw"
+TOPIC_IMU = "imu/data"
+TOPIC_CALIBRATION = "calibration"
+TOPIC_JOINT_ANGLES = "joint_angles"
+TOPIC_DIAGNOSTICS = "/diagnostics"
+
+
+def check_side(side: str) -> None:
+    if side not in SIDES:
+        raise ValueError(f"side must be 'r' or 'l', got {side!r}")
+
+
+def joint_names(side: str) -> tuple:
+    """Published JointState names for one side, in publication order."""
+    check_side(side)
+    return (f"hip_flexion_{side}", f"hip_adduction_{side}", f"hip_rotation_{side}",
+            f"knee_flexion_{side}", f"ankle_dorsiflexion_{side}")
+
+
+JOINT_NAMES = joint_names("r") + joint_names("l")
+SAGITTAL_JOINT_NAMES = tuple(n for n in JOINT_NAMES if "flexion" in n)
+
+
+def check_segment(segment: str) -> str:
+    """Return ``segment`` if it is a contract segment name, else raise ValueError."""
+    if segment not in SEGMENTS:
+        raise ValueError(f"unknown segment {segment!r}; expected one of {', '.join(SEGMENTS)}")
+    return segment
+
+
+def segment_from_namespace(namespace: str) -> str:
+    """The segment a node serves, from its namespace (``/thigh_r`` → ``thigh_r``)."""
+    return namespace.strip("/").split("/")[-1] if namespace.strip("/") else ""
+
+
+def imu_frame(segment: str) -> str:
+    """tf frame id of the sensor on ``segment`` (``thigh_r_imu``)."""
+    return f"{segment}_imu"
+
+
+def side_of(segment: str) -> str | None:
+    """'r', 'l' or None (pelvis)."""
+    return segment[-1] if segment.endswith(("_r", "_l")) else None
+
+
+def joint_segments(joint: str, side: str) -> tuple:
+    """(proximal, distal) segment names of ``joint`` ('hip', 'knee', 'ankle') on ``side``."""
+    check_side(side)
+    prox, dist = _JOINT_SEGMENTS[joint]
+    prox = prox if prox == "pelvis" else f"{prox}_{side}"
+    return prox, f"{dist}_{side}"
+
+
+def _side_sign(side: str) -> float:
+    check_side(side)
+    return 1.0 if side == "r" else -1.0
+
+
+def joint_rotation_to_angles(joint: str, side: str, proximal_from_distal: Rotation) -> np.ndarray:
+    """Clinical angles (rad) of a joint from the distal segment's rotation in the proximal one.
+
+    Returns ``(..., 3)``: flexion (dorsiflexion at the ankle), adduction, internal
+    rotation, per the module docstring. ``proximal_from_distal`` may hold N rotations.
+    """
+    a, b, c = np.moveaxis(proximal_from_distal.as_euler("YXZ"), -1, 0)
+    s = _side_sign(side)
+    return np.stack([_FLEXION_SIGN[joint] * a, s * b, s * c], axis=-1)
+
+
+def angles_to_joint_rotation(joint: str, side: str, angles: np.ndarray) -> Rotation:
+    """Inverse of :func:`joint_rotation_to_angles`: ``angles`` ``(..., 3)`` in rad."""
+    angles = np.asarray(angles, dtype=float)
+    s = _side_sign(side)
+    euler = np.stack([_FLEXION_SIGN[joint] * angles[..., 0], s * angles[..., 1], s * angles[..., 2]], axis=-1)
+    return Rotation.from_euler("YXZ", euler)
+
+
+def joint_angles_from_orientations(orientations: dict, sides=SIDES) -> dict:
+    """All contract joint angles from segment orientations in ``world``.
+
+    ``orientations`` maps segment name → Rotation (one or N). Returns name → angle
+    array (rad) for every joint whose two segments are present.
+    """
+    out = {}
+    for side in sides:
+        for joint in JOINTS:
+            prox, dist = joint_segments(joint, side)
+            if prox not in orientations or dist not in orientations:
+                continue
+            ang = joint_rotation_to_angles(joint, side, orientations[prox].inv() * orientations[dist])
+            out[f"{_FLEXION_NAME[joint]}_{side}"] = ang[..., 0]
+            if joint == "hip":
+                out[f"hip_adduction_{side}"] = ang[..., 1]
+                out[f"hip_rotation_{side}"] = ang[..., 2]
+    return out

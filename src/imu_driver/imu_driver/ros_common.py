@@ -1,0 +1,183 @@
+"""ROS-side helpers shared by every marcha node: QoS, parameters, stamps, diagnostics, main.
+
+QoS per stream (the choice is part of the README contract):
+
+* ``imu/data_raw`` and ``imu/data``: RELIABLE, KEEP_LAST 200, VOLATILE. A lost IMU
+  sample is a hole in the orientation integration and in the recording, and on one
+  host reliability costs little; the deep queue absorbs a busy executor for 1 s at 200 Hz.
+* ``calibration``: RELIABLE, KEEP_LAST 1, TRANSIENT_LOCAL (latched): a node started
+  late still receives the session's calibration.
+* ``joint_angles``: published RELIABLE, KEEP_LAST 10, VOLATILE, so the recorder gets
+  every instant; a controller should subscribe with :data:`CONTROLLER_QOS`
+  (BEST_EFFORT, KEEP_LAST 1: a late angle is worthless to it, it wants the newest).
+* ``/diagnostics``: RELIABLE, KEEP_LAST 10.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+from rclpy.parameter import Parameter
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+
+IMU_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
+                     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+CALIBRATION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+JOINT_ANGLES_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                              reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+CONTROLLER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                            reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+class ParameterError(ValueError):
+    """An invalid parameter at start-up: the node refuses to start with this message."""
+
+
+def stamp_to_ns(stamp) -> int:
+    """``builtin_interfaces/Time`` → integer nanoseconds."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def ns_to_stamp(ns: int, stamp) -> None:
+    """Write integer nanoseconds into a ``builtin_interfaces/Time`` in place."""
+    stamp.sec, stamp.nanosec = divmod(int(ns), 1_000_000_000)
+
+
+def declare(node, name: str, default, description: str, *, read_only: bool = False,
+            min_value=None, max_value=None, choices=None, dynamic_typing: bool = False):
+    """Declare a parameter with a descriptor and return its validated value.
+
+    Ranges become ``FloatingPointRange``/``IntegerRange`` (enforced by rclpy for
+    runtime changes); the start-up value is checked here too, and so are
+    ``choices``. A bad value raises :class:`ParameterError` naming the parameter.
+    """
+    extra = f" One of: {', '.join(map(str, choices))}." if choices else ""
+    desc = ParameterDescriptor(name=name, description=description + extra, read_only=read_only,
+                               dynamic_typing=dynamic_typing)
+    if min_value is not None or max_value is not None:
+        lo = min_value if min_value is not None else (-sys.float_info.max if isinstance(default, float) else -2**63)
+        hi = max_value if max_value is not None else (sys.float_info.max if isinstance(default, float) else 2**63 - 1)
+        if isinstance(default, float):
+            desc.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+        else:
+            desc.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=0)]
+    try:
+        value = node.declare_parameter(name, default, desc).value
+    except Exception as exc:  # rclpy raises several types for a bad override
+        raise ParameterError(f"parameter '{name}': {exc}") from None
+    if isinstance(default, float) and isinstance(value, int):
+        value = float(value)
+    if min_value is not None and value < min_value or max_value is not None and value > max_value:
+        raise ParameterError(f"parameter '{name}' = {value!r} is outside [{min_value}, {max_value}]")
+    if choices is not None and value not in choices:
+        raise ParameterError(f"parameter '{name}' = {value!r} is not one of {', '.join(map(str, choices))}")
+    return value
+
+
+def refuse_read_only_changes(node, read_only_names) -> None:
+    """Install a parameter callback refusing changes to structural parameters with a reason."""
+    read_only_names = set(read_only_names)
+
+    def _check(params):
+        for p in params:
+            if p.name in read_only_names:
+                return SetParametersResult(successful=False,
+                                           reason=f"'{p.name}' is structural; restart the node to change it")
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(_check)
+
+
+def default_environment() -> None:
+    """Keep DDS on loopback unless the user chose otherwise."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def run_node(node_factory, args=None) -> int:
+    """Standard ``main``: init, build the node, spin, shut down cleanly.
+
+    A :class:`ParameterError` at construction prints one clear line and exits 2.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    default_environment()
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = node_factory()
+        rclpy.spin(node)
+    except ParameterError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+__all__ = ["IMU_QOS", "CALIBRATION_QOS", "JOINT_ANGLES_QOS", "CONTROLLER_QOS", "DIAGNOSTICS_QOS",
+           "ParameterError", "stamp_to_ns", "ns_to_stamp", "declare", "refuse_read_only_changes",
+           "default_environment", "run_node", "Parameter"]
+
+
+# --- message conversions (quaternion order goes through imu_driver.rotations) -------------
+
+def rotation_to_quaternion_msg(rot, msg) -> None:
+    """Write a scipy Rotation into a ``geometry_msgs/Quaternion`` in place."""
+    from imu_driver.rotations import rotation_to_xyzw
+    msg.x, msg.y, msg.z, msg.w = (float(v) for v in rotation_to_xyzw(rot))
+
+
+def quaternion_msg_to_rotation(msg):
+    """``geometry_msgs/Quaternion`` → scipy Rotation (raises ValueError on a zero/NaN quaternion)."""
+    from imu_driver.rotations import rotation_from_xyzw
+    return rotation_from_xyzw((msg.x, msg.y, msg.z, msg.w))
+
+
+# --- diagnostics without diagnostic_updater (absent on these machines) -----------------------
+
+class DiagnosticsPublisher:
+    """Publishes ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` at a fixed period.
+
+    ``add_task(name, fn)``: ``fn()`` returns ``(level, message, {key: value})`` with
+    level one of ``OK``, ``WARN``, ``ERROR``, ``STALE`` (class attributes). The
+    status name is ``<node name>: <task name>`` and ``hardware_id`` is given once.
+    """
+
+    OK, WARN, ERROR, STALE = 0, 1, 2, 3
+
+    def __init__(self, node, hardware_id: str, period_s: float = 1.0):
+        from diagnostic_msgs.msg import DiagnosticArray
+        self._node = node
+        self._hardware_id = hardware_id
+        self._tasks = []
+        self._pub = node.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
+        self._timer = node.create_timer(period_s, self.publish)
+
+    def add_task(self, name: str, fn) -> None:
+        self._tasks.append((name, fn))
+
+    def publish(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        arr = DiagnosticArray()
+        arr.header.stamp = self._node.get_clock().now().to_msg()
+        for name, fn in self._tasks:
+            level, message, values = fn()
+            st = DiagnosticStatus()
+            st.level = bytes([int(level)])
+            st.name = f"{self._node.get_fully_qualified_name().lstrip('/')}: {name}"
+            st.message = str(message)
+            st.hardware_id = self._hardware_id
+            st.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
+            arr.status.append(st)
+        self._pub.publish(arr)

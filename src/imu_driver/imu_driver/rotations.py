@@ -1,0 +1,114 @@
+"""The one place that owns quaternion order and conversions.
+
+Core modules use ``scipy.spatial.transform.Rotation`` objects, or numpy arrays of
+quaternions in **w, x, y, z** order (suffix ``_wxyz``).  ROS messages carry
+**x, y, z, w** (suffix ``_xyzw``).  Nothing else in the workspace reorders
+quaternion components by hand: call these functions.
+
+Every rotation here is *active* and maps vectors of the child frame into the parent
+frame: ``world_from_sensor.apply(v_sensor) == v_world``.  A quaternion called
+``q_world_sensor`` is the orientation of ``sensor`` in ``world`` (as tf reads a
+transform with ``frame_id=world`` and ``child_frame_id=sensor``).
+
+No rclpy or ``*_msgs`` import here.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+__all__ = [
+    "Rotation",
+    "rotation_from_wxyz",
+    "rotation_to_wxyz",
+    "rotation_from_xyzw",
+    "rotation_to_xyzw",
+    "wxyz_to_xyzw",
+    "xyzw_to_wxyz",
+    "heading_of",
+    "without_heading",
+    "inclination_heading_error_deg",
+    "align_vectors",
+]
+
+
+def wxyz_to_xyzw(q_wxyz: np.ndarray) -> np.ndarray:
+    """Reorder quaternion(s) ``(..., 4)`` from w,x,y,z to x,y,z,w."""
+    q = np.asarray(q_wxyz, dtype=float)
+    return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
+
+
+def xyzw_to_wxyz(q_xyzw: np.ndarray) -> np.ndarray:
+    """Reorder quaternion(s) ``(..., 4)`` from x,y,z,w to w,x,y,z."""
+    q = np.asarray(q_xyzw, dtype=float)
+    return np.concatenate([q[..., 3:4], q[..., 0:3]], axis=-1)
+
+
+def rotation_from_wxyz(q_wxyz: np.ndarray) -> Rotation:
+    """Rotation(s) from quaternion(s) ``(4,)`` or ``(N, 4)`` in w,x,y,z order."""
+    return Rotation.from_quat(wxyz_to_xyzw(q_wxyz))
+
+
+def rotation_to_wxyz(rot: Rotation) -> np.ndarray:
+    """Quaternion(s) in w,x,y,z order with ``w >= 0`` (the canonical sign)."""
+    q = xyzw_to_wxyz(rot.as_quat())
+    sign = np.where(q[..., 0:1] < 0.0, -1.0, 1.0)
+    return q * sign
+
+
+def rotation_from_xyzw(q_xyzw) -> Rotation:
+    """Rotation from a ROS-ordered quaternion ``(x, y, z, w)`` (sequence or array)."""
+    return Rotation.from_quat(np.asarray(q_xyzw, dtype=float))
+
+
+def rotation_to_xyzw(rot: Rotation) -> np.ndarray:
+    """ROS-ordered quaternion(s) ``(x, y, z, w)``, ``w >= 0``."""
+    return wxyz_to_xyzw(rotation_to_wxyz(rot))
+
+
+def heading_of(rot: Rotation) -> np.ndarray:
+    """Heading (rotation about world z, rad, counter-clockwise from x) of the frame's x axis.
+
+    For a frame whose x axis is nearly vertical the heading is taken from the
+    projection of the frame's z axis instead, so the value is always defined.
+    """
+    m = rot.as_matrix()
+    x_axis = m[..., :, 0]
+    z_axis = m[..., :, 2]
+    horiz = np.hypot(x_axis[..., 0], x_axis[..., 1])
+    use_z = horiz < 0.1
+    hx = np.where(use_z, -z_axis[..., 0], x_axis[..., 0])
+    hy = np.where(use_z, -z_axis[..., 1], x_axis[..., 1])
+    return np.arctan2(hy, hx)
+
+
+def without_heading(rot: Rotation) -> Rotation:
+    """The same orientation with its heading (rotation about world z) removed."""
+    return Rotation.from_euler("z", -heading_of(rot)) * rot
+
+
+def inclination_heading_error_deg(estimate: Rotation, reference: Rotation):
+    """Inclination and heading error (degrees) between two orientations in one world frame.
+
+    The error quaternion in the earth frame is ``e = estimate * reference⁻¹``;
+    heading error ``2·atan(|e_z/e_w|)``, inclination error ``2·acos(sqrt(e_w²+e_z²))``
+    (the BROAD definitions, Laidig et al. 2021). Returns ``(inclination, heading)``
+    arrays of shape ``(N,)`` or scalars.
+    """
+    e = rotation_to_wxyz(estimate * reference.inv())
+    w, z = np.abs(e[..., 0]), e[..., 3]
+    heading = 2.0 * np.arctan2(np.abs(z), w)
+    inclination = 2.0 * np.arccos(np.clip(np.sqrt(w * w + z * z), 0.0, 1.0))
+    return np.degrees(inclination), np.degrees(heading)
+
+
+def align_vectors(targets: np.ndarray, sources: np.ndarray, weights=None) -> Rotation:
+    """Least-squares rotation ``R`` with ``R.apply(sources) ≈ targets`` (Wahba's problem).
+
+    ``targets`` and ``sources`` are ``(N, 3)``; with one pair the minimal rotation is
+    returned (the axis-angle rotation of the thesis's eq. 13).
+    """
+    targets = np.atleast_2d(np.asarray(targets, dtype=float))
+    sources = np.atleast_2d(np.asarray(sources, dtype=float))
+    rot, _ = Rotation.align_vectors(targets, sources, weights=weights)
+    return rot

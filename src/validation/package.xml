@@ -1,0 +1,33 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>validation</name>
+  <version>0.1.0</version>
+  <description>Record, replay and reprocess marcha sessions as rosbag2 MCAP bags; compare joint angles against optical motion capture; the simulated-rig demo.</description>
+  <maintainer email="marcha@example.org">marcha developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>imu_driver</exec_depend>
+  <exec_depend>calibration</exec_depend>
+  <exec_depend>ekf_fusion</exec_depend>
+  <exec_depend>joint_angles</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-mcap</exec_depend>
+  <exec_depend>python3-rosbags</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>
