@@ -3,7 +3,7 @@
 <package format="3">
   <name>joint_angles</name>
   <version>0.1.0</version>
-  <description>Hip, knee and ankle angles (Grood & Suntay JCS) from segment orientations, published live as sensor_msgs/JointState for marcha.</description>
+  <description>Hip, knee and ankle angles (Grood &amp; Suntay JCS) from segment orientations, published live as sensor_msgs/JointState for marcha.</description>
   <maintainer email="marcha@example.org">marcha developers</maintainer>
   <license>Apache-2.0</license>
 

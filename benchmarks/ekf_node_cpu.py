@@ -1,0 +1,116 @@
+#!/usr/bin/env python3
+"""CPU one ``ekf_node`` process uses when fed over DDS at given sample rates.
+
+    python benchmarks/ekf_node_cpu.py [--rates 100,500] [--seconds 10]
+
+Starts ``python -m ekf_fusion.ekf_node`` in namespace /shank_r as its own process (as
+``ros2 run`` would), latches a calibration, publishes synthetic raw samples (slow swinging
+motion, exact gravity) in real time from this process, and reads the node's CPU time
+(user + system, /proc/PID/stat) over the feeding window only (start-up excluded). Prints
+a table: rate, samples sent, imu/data received, CPU % of one core, CPU µs per sample.
+Linux only (/proc). Keep ROS_DOMAIN_ID / ROS_AUTOMATIC_DISCOVERY_RANGE set by the caller.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import TransformStamped
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import Imu
+
+from imu_driver.ros_common import CALIBRATION_QOS, IMU_QOS, ns_to_stamp, rotation_to_quaternion_msg
+
+G = 9.80665
+
+
+def cpu_seconds(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def measure(rate_hz: float, seconds: float):
+    proc = subprocess.Popen([sys.executable, "-m", "ekf_fusion.ekf_node", "--ros-args", "-r", "__ns:=/shank_r",
+                             "-p", "init_duration_s:=0.2"],
+                            env=dict(os.environ), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    node = Node("ekf_cpu_feeder", context=ctx)
+    raw = node.create_publisher(Imu, "/shank_r/imu/data_raw", IMU_QOS)
+    cal = node.create_publisher(TransformStamped, "/shank_r/calibration", CALIBRATION_QOS)
+    received = []
+    node.create_subscription(Imu, "/shank_r/imu/data", lambda m: received.append(1), IMU_QOS)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 30.0
+        while node.count_subscribers("/shank_r/imu/data_raw") < 1 or node.count_publishers("/shank_r/imu/data") < 1:
+            executor.spin_once(timeout_sec=0.05)
+            if time.monotonic() > deadline:
+                raise RuntimeError("ekf_node did not come up within 30 s")
+        msg = TransformStamped()
+        msg.header.frame_id, msg.child_frame_id = "shank_r", "shank_r_imu"
+        ns_to_stamp(int(0.1e9), msg.header.stamp)
+        rotation_to_quaternion_msg(Rotation.identity(), msg.transform.rotation)
+        cal.publish(msg)
+        time.sleep(1.0)  # let the process settle before measuring
+        n = int(rate_hz * seconds)
+        cpu0, wall0 = cpu_seconds(proc.pid), time.monotonic()
+        for i in range(n):
+            t = i / rate_hz
+            # Still for 1 s (initialisation), then a 1 Hz swing of ±30° about y.
+            angle = 0.0 if t < 1.0 else np.radians(30.0) * np.sin(2 * np.pi * (t - 1.0))
+            rate = 0.0 if t < 1.0 else np.radians(30.0) * 2 * np.pi * np.cos(2 * np.pi * (t - 1.0))
+            a = Rotation.from_euler("y", angle).inv().apply([0.0, 0.0, G])
+            m = Imu()
+            ns_to_stamp(int(t * 1e9), m.header.stamp)
+            m.header.frame_id = "shank_r_imu"
+            m.orientation_covariance[0] = -1.0
+            m.angular_velocity.y = float(rate)
+            m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z = (float(v) for v in a)
+            raw.publish(m)
+            executor.spin_once(timeout_sec=0.0)
+            sleep = wall0 + (i + 1) / rate_hz - time.monotonic()
+            if sleep > 0:
+                time.sleep(sleep)
+        end = time.monotonic() + 2.0
+        while len(received) < n - int(rate_hz) and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        cpu1, wall1 = cpu_seconds(proc.pid), time.monotonic()
+        cpu = cpu1 - cpu0
+        return n, len(received), 100.0 * cpu / (wall1 - wall0), 1e6 * cpu / n
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--rates", default="100,500")
+    ap.add_argument("--seconds", type=float, default=10.0)
+    args = ap.parse_args(argv)
+    rows = [(float(r), *measure(float(r), args.seconds)) for r in args.rates.split(",")]
+    print(f"\nekf_node CPU, one process, fed over DDS for {args.seconds:.0f} s per rate")
+    print(f"{'rate Hz':>8} | {'sent':>6} | {'imu/data':>8} | {'CPU % core':>10} | {'CPU µs/sample':>13}")
+    print("-" * 9 + "|" + "-" * 8 + "|" + "-" * 10 + "|" + "-" * 12 + "|" + "-" * 14)
+    for rate, n, got, pct, us in rows:
+        print(f"{rate:8.0f} | {n:6d} | {got:8d} | {pct:10.1f} | {us:13.0f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,77 @@
+"""Write and read a board's sensor calibration YAML (``<board>.yaml``).
+
+The schema is owned by :mod:`imu_driver.sensor_calibration` (the bridge reads it,
+``format: marcha_sensor_calibration``, ``version: 1``). This module fills it from a
+:class:`calibration.sensor_model.SensorFit` and adds information keys the bridge
+ignores: ``firmware_version``, ``accel_scale``, ``misalignment_used``, per-face
+``residuals`` and the face means. No rclpy here.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import tempfile
+
+import numpy as np
+import yaml
+
+from imu_driver.sensor_calibration import (CalibrationFileError, SensorCalibration, load_sensor_calibration)
+
+from .sensor_model import SensorFit
+
+__all__ = ["write_board_file", "read_board_file", "CalibrationFileError"]
+
+
+def _plain(v):
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_plain(x) for x in v]
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
+
+
+def write_board_file(path: str, fit: SensorFit, board_id: int, accel_range_g: int, gyro_range_dps: int,
+                     firmware_version: str = "", segment: str = "", positions=()) -> SensorCalibration:
+    """Validate through the bridge's own class, then write atomically. Returns that object."""
+    cal = SensorCalibration(board_id=board_id, accel_range_g=accel_range_g, gyro_range_dps=gyro_range_dps,
+                            accel_offset_mps2=fit.accel_offset_m_s2, accel_correction=fit.accel_correction,
+                            gyro_bias_radps=fit.gyro_bias_rad_s,
+                            accel_residual_std_mps2=fit.residuals.get("accel_residual_std_m_s2",
+                                                                      fit.residuals.get("accel_norm_rms_m_s2")),
+                            gyro_residual_std_radps=fit.residuals.get("gyro_bias_residual_std_rad_s"),
+                            segment=segment, method=f"six-position {fit.method}",
+                            created=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
+    data = cal.to_dict()
+    data["firmware_version"] = str(firmware_version)
+    data["accel_scale"] = [float(v) for v in fit.accel_scale]
+    data["residuals"] = _plain(fit.residuals)
+    data["faces"] = {p.face: {"accel_mean_mps2": _plain(p.accel_mean), "gyro_mean_radps": _plain(p.gyro_mean),
+                              "samples": int(p.n)} for p in positions}
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".board-", suffix=".yaml", dir=directory)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write("# marcha sensor calibration (schema: imu_driver docs/protocol.md), six-position\n")
+            yaml.safe_dump(data, fh, sort_keys=False)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return cal
+
+
+def read_board_file(path: str) -> tuple:
+    """``(SensorCalibration, extra dict)``; raises ``CalibrationFileError`` as the bridge would."""
+    cal = load_sensor_calibration(path)
+    with open(path, encoding="utf-8") as fh:
+        data = yaml.safe_load(fh)
+    extra = {k: data[k] for k in ("firmware_version", "accel_scale", "residuals", "faces") if k in data}
+    return cal, extra

@@ -1,0 +1,430 @@
+"""Anatomical calibration node: guides the protocol, checks it, publishes ``<seg>/calibration``.
+
+Subscribes ``<seg>/imu/data_raw`` for every configured segment, finds the protocol
+phases in the data (``mode:=automatic``, default) or from operator marks (Trigger
+services ``calibration/start_<phase>`` and ``calibration/finish``), runs
+:func:`calibration.anatomical.calibrate` and, only if every quality check passes,
+publishes one latched ``geometry_msgs/TransformStamped`` per segment: frame_id
+``<seg>``, child ``<seg>_imu``, rotation ``q_segment_sensor``, stamp = the sample
+time of the middle of the static window. Progress and refusals go to
+``calibration/status`` (std_msgs/String, JSON) and ``/diagnostics``. With
+``session_file`` set, a passing calibration is written there and re-published on
+the next start without a new protocol.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import numpy as np
+from geometry_msgs.msg import TransformStamped
+from rclpy.node import Node
+from sensor_msgs.msg import Imu
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from imu_driver.contract import RIGHT_LEG_SEGMENTS, TOPIC_CALIBRATION, TOPIC_IMU_RAW, check_segment, imu_frame
+from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, DiagnosticsPublisher, ParameterError, declare,
+                                   ns_to_stamp, refuse_read_only_changes, rotation_to_quaternion_msg, run_node,
+                                   stamp_to_ns)
+
+from . import session_file
+from .anatomical import (CalibrationError, CalibrationThresholds, calibrate, required_phases, scan_protocol)
+
+INSTRUCTIONS = {
+    "static": "stand upright, feet hip-width apart and parallel, arms by the sides, still for 5 s",
+    "abduction_r": "right leg: 3 slow abduction/adduction repetitions, knee straight (~6 s), then still 2 s",
+    "abduction_l": "left leg: 3 slow abduction/adduction repetitions, knee straight (~6 s), then still 2 s",
+    "trunk_bow": "bend forward at the hips, knees and back straight, 3 repetitions (~6 s)",
+    "static_end": "stand still for 2 s",
+}
+MODES = ("automatic", "manual")
+# A phase window in which a sensor delivered fewer than this share of the expected samples
+# is refused as "sensor missing from the phase" (dropouts of a few frames are tolerated).
+MIN_COVERAGE = 0.9
+# A sensor whose newest sample is this much older than the newest of any sensor is silent.
+SILENT_S = 2.0
+
+
+class _SensorBuffer:
+    """Raw samples of one segment: stamps (ns) and SI values, plus counters for reporting."""
+
+    def __init__(self):
+        self.clear()
+        self.rejected_stamp = 0
+        self.nonfinite = 0
+
+    def clear(self):
+        self.stamps, self.gyro, self.accel = [], [], []
+
+    def trim_before(self, ns):
+        k = int(np.searchsorted(np.asarray(self.stamps, dtype=np.int64), ns))
+        if k:
+            del self.stamps[:k], self.gyro[:k], self.accel[:k]
+
+
+class CalibrationNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("calibration_node", **kwargs)
+        segs = declare(self, "segments", list(RIGHT_LEG_SEGMENTS),
+                       "Segments that wear a sensor (contract names).", read_only=True)
+        try:
+            self._segments = tuple(check_segment(s) for s in segs)
+        except ValueError as exc:
+            raise ParameterError(f"parameter 'segments': {exc}") from None
+        if not self._segments or len(set(self._segments)) != len(self._segments):
+            raise ParameterError("parameter 'segments' must list each segment once (at least one)")
+        self._mode = declare(self, "mode", "automatic", "How phases are found: from the data, or from the "
+                             "calibration/start_<phase> services.", read_only=True, choices=MODES)
+        self._session_path = declare(self, "session_file", "", "YAML to write a passing calibration to and to "
+                                     "reload on start ('' = neither).", read_only=True)
+        self._period_s = declare(self, "detection_period_s", 0.5, "How often (s) the buffered data are scanned.",
+                                 min_value=0.05, max_value=10.0, read_only=True)
+        self._max_buffer_s = declare(self, "max_buffer_s", 300.0, "Longest protocol kept (s); older samples "
+                                     "are dropped.", min_value=30.0, max_value=3600.0)
+        defaults = CalibrationThresholds()
+        self._thresholds = CalibrationThresholds(
+            min_static_s=declare(self, "min_static_s", defaults.min_static_s,
+                                 "Shortest accepted static posture (s).", min_value=1.0, max_value=60.0),
+            min_functional_rate_rad_s=declare(
+                self, "min_functional_rate_rad_s", defaults.min_functional_rate_rad_s,
+                "Angular rate (90th percentile, rad/s) the functional movements must reach.",
+                min_value=0.05, max_value=5.0),
+            accel_saturation_m_s2=declare(self, "accel_saturation_m_s2", defaults.accel_saturation_m_s2,
+                                          "|accel| component treated as saturated (m/s²).",
+                                          min_value=10.0, max_value=1000.0),
+            gyro_saturation_rad_s=declare(self, "gyro_saturation_rad_s", defaults.gyro_saturation_rad_s,
+                                          "|gyro| component treated as saturated (rad/s).",
+                                          min_value=1.0, max_value=100.0))
+        refuse_read_only_changes(self, ["segments", "mode", "session_file", "detection_period_s"])
+
+        self._buffers = {s: _SensorBuffer() for s in self._segments}
+        self._pubs = {s: self.create_publisher(TransformStamped, f"{s}/{TOPIC_CALIBRATION}", CALIBRATION_QOS)
+                      for s in self._segments}
+        for s in self._segments:
+            self.create_subscription(Imu, f"{s}/{TOPIC_IMU_RAW}", lambda msg, s=s: self._on_imu(s, msg), IMU_QOS)
+        # Latched so a late operator console sees the current state.
+        self._status_pub = self.create_publisher(String, "calibration/status", CALIBRATION_QOS)
+        self._needed = required_phases(self._segments)
+        for phase in self._needed:
+            self.create_service(Trigger, f"calibration/start_{phase}",
+                                lambda req, resp, p=phase: self._on_start_phase(p, resp))
+        self.create_service(Trigger, "calibration/finish", self._on_finish)
+        self.create_service(Trigger, "calibration/reset", self._on_reset)
+        self._diag = DiagnosticsPublisher(self, hardware_id="calibration")
+        self._diag.add_task("anatomical calibration", self._diagnostic)
+
+        self._state = "capturing"
+        self._manual = self._mode == "manual"
+        self._marks = []                   # manual: [(phase, stamp_ns)], 'finish' last
+        self._found = {}
+        self._next_phase = self._needed[0]
+        self._message = ""
+        self._last_status = None
+        self._result = None
+        self._attempts = 0
+        self._ref_ns = None
+        self._load_error = None
+        self.get_logger().info(
+            f"calibration_node: segments {', '.join(self._segments)}; mode {self._mode}; protocol "
+            f"{' -> '.join(self._needed)}; session file {self._session_path or '(none)'}; "
+            f"min static {self._thresholds.min_static_s} s, min functional rate "
+            f"{self._thresholds.min_functional_rate_rad_s} rad/s")
+        if self._session_path and os.path.exists(self._session_path):
+            self._load_session()
+        if self._state == "capturing":
+            self._set_message(f"waiting for '{self._next_phase}': {INSTRUCTIONS[self._next_phase]}")
+        self.create_timer(self._period_s, self._tick)
+        self._publish_status()
+
+    # --- input -----------------------------------------------------------------------------
+    def _on_imu(self, seg, msg):
+        if self._state not in ("capturing", "refused"):
+            return
+        buf = self._buffers[seg]
+        ns = stamp_to_ns(msg.header.stamp)
+        if buf.stamps and ns <= buf.stamps[-1]:
+            buf.rejected_stamp += 1
+            self.get_logger().warning(f"{seg}: stamp not increasing ({buf.rejected_stamp} samples dropped)",
+                                      throttle_duration_sec=5.0)
+            return
+        w, a = msg.angular_velocity, msg.linear_acceleration
+        gyro, accel = (w.x, w.y, w.z), (a.x, a.y, a.z)
+        if not all(np.isfinite(gyro + accel)):
+            # Kept: the calibration refuses a phase containing it, naming the segment.
+            buf.nonfinite += 1
+            self.get_logger().warning(f"{seg}: non-finite IMU sample ({buf.nonfinite} so far)",
+                                      throttle_duration_sec=5.0)
+        buf.stamps.append(ns)
+        buf.gyro.append(gyro)
+        buf.accel.append(accel)
+
+    def _arrays(self):
+        """Common time base: the first segment's stamps over the span all segments cover.
+
+        Returns (stamps_ns (N,), t (N,) s, gyro, accel) or None if some segment has no data.
+        """
+        if any(len(b.stamps) < 2 for b in self._buffers.values()):
+            return None
+        ref = self._buffers[self._segments[0]]
+        stamps = np.asarray(ref.stamps, dtype=np.int64)
+        lo = max(b.stamps[0] for b in self._buffers.values())
+        hi = min(b.stamps[-1] for b in self._buffers.values())
+        stamps = stamps[(stamps >= lo) & (stamps <= hi)]
+        if stamps.size < 2:
+            return None
+        t = (stamps - stamps[0]) * 1e-9
+        gyro, accel = {}, {}
+        for seg, b in self._buffers.items():
+            ts = (np.asarray(b.stamps, dtype=np.int64) - stamps[0]) * 1e-9
+            g, a = np.asarray(b.gyro, dtype=float), np.asarray(b.accel, dtype=float)
+            gyro[seg] = np.stack([np.interp(t, ts, g[:, k]) for k in range(3)], axis=1)
+            accel[seg] = np.stack([np.interp(t, ts, a[:, k]) for k in range(3)], axis=1)
+        return stamps, t, gyro, accel
+
+    def _check_coverage(self, stamps, phases):
+        """Refuse a phase in which a sensor delivered too few samples (silent or dropped out)."""
+        dt_ns = np.median(np.diff(stamps))
+        for name, (i0, i1) in phases.items():
+            lo, hi = stamps[i0], stamps[i1 - 1]
+            expected = (hi - lo) / dt_ns + 1
+            for seg, b in self._buffers.items():
+                st = np.asarray(b.stamps, dtype=np.int64)
+                have = int(np.count_nonzero((st >= lo) & (st <= hi)))
+                # Rates may differ slightly between boards; count against this board's own rate.
+                own = np.median(np.diff(st)) if st.size > 1 else dt_ns
+                if have < MIN_COVERAGE * (hi - lo) / own:
+                    raise CalibrationError(f"sensor {seg} missing from phase '{name}' ({have} of "
+                                           f"~{int(expected)} samples)", redo=[name])
+
+    # --- the protocol ------------------------------------------------------------------------
+    def _tick(self):
+        if self._state in ("capturing", "refused"):
+            newest = self._newest_stamp()
+            if newest is not None:
+                for b in self._buffers.values():
+                    b.trim_before(newest - int(self._max_buffer_s * 1e9))
+            if not self._manual:
+                self._scan()
+        self._publish_status()
+
+    def _scan(self):
+        newest = self._newest_stamp()
+        silent = {seg: (newest - b.stamps[-1]) * 1e-9 for seg, b in self._buffers.items() if b.stamps}
+        silent = {seg: dt for seg, dt in silent.items() if dt > SILENT_S}
+        if silent:
+            # The common time base ends where the silent sensor stopped: say so instead of waiting.
+            self._set_message("no data from " + ", ".join(f"{seg} for {dt:.1f} s" for seg, dt in silent.items())
+                              + ": check the board and its bridge; the protocol cannot continue without it")
+            return
+        data = self._arrays()
+        if data is None:
+            missing = [s for s, b in self._buffers.items() if len(b.stamps) < 2]
+            if missing:
+                self._set_message(f"waiting for data from {', '.join(missing)}")
+            return
+        stamps, t, gyro, accel = data
+        try:
+            found, nxt = scan_protocol(t, gyro, accel, self._segments, self._thresholds)
+        except CalibrationError as exc:
+            self._set_message(f"cannot scan the data: {exc}")
+            return
+        if list(found) != list(self._found) or nxt != self._next_phase:
+            for name in found:
+                if name not in self._found:
+                    i0, i1 = found[name]
+                    self.get_logger().info(f"phase '{name}' detected: {t[i0]:.1f}-{t[i1 - 1]:.1f} s "
+                                           f"after the first sample")
+            self._found, self._next_phase = dict(found), nxt
+            if nxt is not None:
+                self._set_message(f"waiting for '{nxt}': {INSTRUCTIONS[nxt]}")
+        if nxt is None:
+            self._run_calibration(stamps, t, gyro, accel, found)
+
+    def _run_calibration(self, stamps, t, gyro, accel, phases):
+        self._attempts += 1
+        try:
+            self._check_coverage(stamps, phases)
+            result = calibrate(t, gyro, accel, self._segments, phases=phases, thresholds=self._thresholds)
+        except CalibrationError as exc:
+            self._refuse(exc)
+            return False
+        ref_ns = int(stamps[result.reference_index])
+        self._accept(result, ref_ns)
+        if self._session_path:
+            try:
+                session_file.save(self._session_path, result, reference_stamp_ns=ref_ns)
+                self.get_logger().info(f"session calibration written to {self._session_path}")
+            except OSError as exc:
+                self.get_logger().error(f"cannot write session file {self._session_path}: {exc}")
+        return True
+
+    def _refuse(self, exc: CalibrationError):
+        self._state = "refused"
+        redo = ", ".join(exc.redo) if exc.redo else "the whole protocol"
+        self._set_message(f"calibration refused: {exc.reason}. Redo: {redo}; the protocol restarts "
+                          f"from '{self._needed[0]}'")
+        self.get_logger().error(f"calibration refused (attempt {self._attempts}): {exc.reason}; redo {redo}")
+        # Start over: the next attempt is a complete protocol from the static posture.
+        for b in self._buffers.values():
+            b.clear()
+        self._found, self._next_phase, self._marks = {}, self._needed[0], []
+        self._manual = self._mode == "manual"
+
+    def _accept(self, result, ref_ns, loaded=False):
+        self._result, self._ref_ns = result, ref_ns
+        self._state = "loaded" if loaded else "calibrated"
+        for seg in self._segments:
+            msg = TransformStamped()
+            ns_to_stamp(ref_ns, msg.header.stamp)
+            msg.header.frame_id = seg
+            msg.child_frame_id = imu_frame(seg)
+            rotation_to_quaternion_msg(result.segment_from_sensor[seg], msg.transform.rotation)
+            self._pubs[seg].publish(msg)
+        summary = "; ".join(
+            f"{seg}: {np.degrees(result.segment_from_sensor[seg].magnitude()):.1f}° mounting"
+            for seg in self._segments)
+        how = f"loaded from {self._session_path}" if loaded else "passed all checks"
+        self._set_message(f"calibration {how}; published for {len(self._segments)} segments")
+        self.get_logger().info(f"calibration {how}: {summary}")
+        for b in self._buffers.values():
+            b.clear()
+
+    def _load_session(self):
+        try:
+            result, ref_ns = session_file.load(self._session_path)
+            missing = [s for s in self._segments if s not in result.segment_from_sensor]
+            if missing:
+                raise session_file.SessionFileError(
+                    f"{self._session_path}: no calibration for segment(s) {', '.join(missing)}")
+            if ref_ns is None:
+                raise session_file.SessionFileError(f"{self._session_path}: 'reference_stamp_ns' missing")
+        except session_file.SessionFileError as exc:
+            self._state = "capturing"
+            self._message = ""
+            self.get_logger().error(f"session file rejected, a new calibration is needed: {exc}")
+            self._load_error = str(exc)
+            return
+        self._accept(result, ref_ns, loaded=True)
+
+    # --- services -----------------------------------------------------------------------------
+    def _newest_stamp(self):
+        return max((b.stamps[-1] for b in self._buffers.values() if b.stamps), default=None)
+
+    def _on_start_phase(self, phase, response):
+        if self._state in ("calibrated", "loaded"):
+            response.success, response.message = False, "already calibrated; call calibration/reset first"
+            return response
+        if phase == self._needed[0]:
+            if not self._manual:
+                self.get_logger().info("operator marks phases: automatic detection off for this attempt")
+            self._manual = True
+            self._state = "capturing"
+            self._marks = []
+            for b in self._buffers.values():
+                b.clear()
+            self._marks.append((phase, None))   # starts with the first sample received
+        elif not self._manual or not self._marks:
+            response.success = False
+            response.message = f"start with calibration/start_{self._needed[0]}"
+            return response
+        else:
+            self._marks.append((phase, self._newest_stamp()))
+        self._next_phase = phase
+        self._set_message(f"'{phase}' (operator mark): {INSTRUCTIONS[phase]}")
+        response.success, response.message = True, f"phase '{phase}' started: {INSTRUCTIONS[phase]}"
+        return response
+
+    def _on_finish(self, request, response):
+        if not self._manual or not self._marks:
+            response.success = False
+            response.message = ("nothing to finish: mark phases with calibration/start_<phase> "
+                                "(automatic mode finishes by itself)")
+            return response
+        data = self._arrays()
+        if data is None:
+            self._refuse(CalibrationError("no data from " + ", ".join(
+                s for s, b in self._buffers.items() if len(b.stamps) < 2), redo=self._needed))
+        else:
+            stamps, t, gyro, accel = data
+            bounds = [stamps[0] if ns is None else ns for _, ns in self._marks] + [stamps[-1] + 1]
+            phases = {}
+            for (name, _), lo, hi in zip(self._marks, bounds[:-1], bounds[1:]):
+                i0, i1 = int(np.searchsorted(stamps, lo)), int(np.searchsorted(stamps, hi))
+                if i1 - i0 >= 2:
+                    phases[name] = (i0, i1)
+            self._run_calibration(stamps, t, gyro, accel, phases)
+        response.success = self._state == "calibrated"
+        response.message = self._message
+        return response
+
+    def _on_reset(self, request, response):
+        for b in self._buffers.values():
+            b.clear()
+        self._state, self._found, self._marks = "capturing", {}, []
+        self._next_phase = self._needed[0]
+        self._manual = self._mode == "manual"
+        self._set_message(f"reset; waiting for '{self._next_phase}': {INSTRUCTIONS[self._next_phase]}")
+        self.get_logger().info("calibration reset by the operator: the published calibration stays latched "
+                               "until a new one passes")
+        response.success, response.message = True, self._message
+        return response
+
+    # --- status ------------------------------------------------------------------------------------
+    def _set_message(self, text):
+        if text != self._message:
+            self._message = text
+            self.get_logger().info(text)
+            self._publish_status()
+
+    def _status(self):
+        newest = self._newest_stamp()
+        sensors = {}
+        for seg, b in self._buffers.items():
+            silent = (newest - b.stamps[-1]) * 1e-9 if b.stamps and newest is not None else None
+            sensors[seg] = {"samples": len(b.stamps), "nonfinite": b.nonfinite,
+                            "stamp_rejected": b.rejected_stamp,
+                            "silent_s": None if silent is None else round(silent, 2)}
+        done = [p for p in self._needed if p in self._found] if not self._manual else [m for m, _ in self._marks]
+        if self._state in ("calibrated", "loaded"):
+            done = list(self._needed)
+        out = {"state": self._state, "mode": "manual" if self._manual else "automatic",
+               "next_phase": None if self._state in ("calibrated", "loaded") else self._next_phase,
+               "phases_done": done, "progress": f"{len(done)}/{len(self._needed)}",
+               "message": self._message, "sensors": sensors}
+        if self._result is not None:
+            out["reference_stamp_ns"] = self._ref_ns
+        if self._load_error and self._state != "loaded":
+            out["session_file_error"] = self._load_error
+        return out
+
+    def _publish_status(self):
+        if not hasattr(self, "_status_pub"):
+            return
+        status = json.dumps(self._status(), sort_keys=True)
+        if status != self._last_status:
+            self._last_status = status
+            self._status_pub.publish(String(data=status))
+
+    def _diagnostic(self):
+        st = self._status()
+        level = {"calibrated": DiagnosticsPublisher.OK, "loaded": DiagnosticsPublisher.OK,
+                 "refused": DiagnosticsPublisher.ERROR}.get(self._state, DiagnosticsPublisher.WARN)
+        values = {"state": self._state, "next_phase": st["next_phase"], "progress": st["progress"]}
+        for seg, s in st["sensors"].items():
+            values[f"{seg} samples"] = s["samples"]
+            values[f"{seg} nonfinite"] = s["nonfinite"]
+        return level, self._message, values
+
+    @property
+    def state(self):
+        return self._state
+
+
+def main(args=None):
+    sys.exit(run_node(CalibrationNode, args))
+
+
+if __name__ == "__main__":
+    main()

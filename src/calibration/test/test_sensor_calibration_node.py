@@ -1,0 +1,131 @@
+"""SensorCalibrationNode over real DDS: a six-position stream in, a bridge-loadable board file out."""
+import json
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu
+from std_msgs.msg import String
+
+from calibration.sensor_calibration_node import SensorCalibrationNode
+from calibration.sensor_model import FACES, GRAVITY_M_S2, face_vector
+from imu_driver.ros_common import CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, ns_to_stamp
+from imu_driver.rotations import Rotation
+from imu_driver.sensor_calibration import load_sensor_calibration
+
+RATE = 100.0
+A_TRUE = np.diag([1.02, 0.985, 1.01]) @ (np.eye(3) + np.array([[0, 0.01, -0.015], [0.008, 0, 0.01],
+                                                                 [-0.012, 0.006, 0]]))
+OFFSET = np.array([0.35, -0.25, 0.5])
+BIAS = np.array([0.05, -0.08, 0.02])
+
+
+def _stream(rng, faces, tilt_deg=None, hold_s=3.5, move_s=1.0):
+    """Nominal accel/gyro of a board laid on ``faces`` in turn, handled in between."""
+    acc, gyr = [], []
+    for k, f in enumerate(faces):
+        up = face_vector(f)
+        if tilt_deg and tilt_deg[k]:
+            perp = np.cross(up, [0.3, 0.5, 0.7])
+            up = Rotation.from_rotvec(np.radians(tilt_deg[k]) * perp / np.linalg.norm(perp)).apply(up)
+        n = int(hold_s * RATE)
+        acc.append(np.tile(A_TRUE @ (GRAVITY_M_S2 * up) + OFFSET, (n, 1)) + rng.normal(0, 0.03, (n, 3)))
+        gyr.append(BIAS + rng.normal(0, 0.003, (n, 3)))
+        m = int(move_s * RATE)
+        acc.append(acc[-1][:1] + rng.normal(0, 2.0, (m, 3)))
+        gyr.append(rng.normal(0, 1.5, (m, 3)))
+    return np.vstack(acc), np.vstack(gyr)
+
+
+@pytest.fixture
+def ros():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    nodes = []
+    yield ctx, ex, nodes
+    for n in nodes:
+        ex.remove_node(n)
+        n.destroy_node()
+    ex.shutdown()
+    rclpy.shutdown(context=ctx)
+
+
+def _spin_until(ex, cond, timeout_s):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not cond():
+        ex.spin_once(timeout_sec=0.02)
+    return cond()
+
+
+def _run(ros, tmp_path, accel, gyro, params=(), with_bridge_diagnostics=True):
+    ctx, ex, nodes = ros
+    node = SensorCalibrationNode(context=ctx, namespace="/thigh_r",
+                                 parameter_overrides=[Parameter("output_dir", value=str(tmp_path)), *params])
+    tester = Node("tester", context=ctx, namespace="/thigh_r")
+    nodes += [node, tester]
+    ex.add_node(node), ex.add_node(tester)
+    statuses = []
+    tester.create_subscription(String, "sensor_calibration/status", lambda m: statuses.append(json.loads(m.data)),
+                               CALIBRATION_QOS)
+    pub = tester.create_publisher(Imu, "imu/data_raw", IMU_QOS)
+    assert _spin_until(ex, lambda: pub.get_subscription_count() > 0, 10.0)
+    if with_bridge_diagnostics:
+        diag = tester.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
+        assert _spin_until(ex, lambda: diag.get_subscription_count() > 0, 10.0)
+        arr = DiagnosticArray(status=[DiagnosticStatus(name="thigh_r/can_bridge: thigh_r imu", values=[
+            KeyValue(key=k, value=v) for k, v in (("board_id", "2"), ("segment", "thigh_r"),
+                                                   ("firmware_version", "0.3.1"), ("accel_range_g", "8"),
+                                                   ("gyro_range_dps", "1000"), ("calibration", "nominal"))])])
+        diag.publish(arr)
+        assert _spin_until(ex, lambda: node._bridge.get("board_id") == "2", 5.0)
+    for k0 in range(0, len(accel), 20):
+        for k in range(k0, min(len(accel), k0 + 20)):
+            msg = Imu()
+            ns_to_stamp(1_000_000_000_000 + int(k * 1e9 / RATE), msg.header.stamp)
+            (msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z) = map(float, accel[k])
+            (msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z) = map(float, gyro[k])
+            pub.publish(msg)
+        target = min(len(accel), k0 + 20)
+        _spin_until(ex, lambda: node._count >= target or node.state != "capturing", 5.0)
+    _spin_until(ex, lambda: statuses and statuses[-1]["state"] != "capturing", 2.0)
+    return node, statuses
+
+
+def test_guided_capture_writes_board_file(ros, tmp_path):
+    rng = np.random.default_rng(0)
+    order = ["x_up", "z_up", "z_down", "y_down", "x_down", "y_up"]      # any order is accepted
+    accel, gyro = _stream(rng, order)
+    node, statuses = _run(ros, tmp_path, accel, gyro)
+    assert node.state == "done", statuses[-1]
+    cal = load_sensor_calibration(str(tmp_path / "board_2.yaml"))
+    assert cal.board_id == 2 and cal.accel_range_g == 8 and cal.segment == "thigh_r"
+    np.testing.assert_allclose(np.linalg.inv(cal.accel_correction), A_TRUE, atol=2e-3)
+    np.testing.assert_allclose(cal.accel_offset_mps2, OFFSET, atol=0.01)
+    np.testing.assert_allclose(cal.gyro_bias_radps, BIAS, atol=1e-3)
+    assert any("z_up" in s["message"] and s["next_face"] == "z_up" for s in statuses)   # it guided
+    assert statuses[-1]["file"].endswith("board_2.yaml")
+
+
+def test_badly_held_position_rejected_then_redone(ros, tmp_path):
+    rng = np.random.default_rng(1)
+    faces = ["z_up", "z_down", "x_up", "x_up", "x_down", "y_up", "y_down"]
+    accel, gyro = _stream(rng, faces, tilt_deg=[0, 0, 12.0, 0, 0, 0, 0])
+    node, statuses = _run(ros, tmp_path, accel, gyro)
+    assert any(s["message"].startswith("position rejected: face x_up held") for s in statuses)
+    assert node.state == "done"
+    assert load_sensor_calibration(str(tmp_path / "board_2.yaml")).board_id == 2
+
+
+def test_unknown_board_refused_without_diagnostics(ros, tmp_path):
+    rng = np.random.default_rng(2)
+    accel, gyro = _stream(rng, FACES)
+    node, statuses = _run(ros, tmp_path, accel, gyro, with_bridge_diagnostics=False)
+    assert node.state == "refused" and "board id or ranges unknown" in statuses[-1]["message"]
+    assert not list(tmp_path.iterdir())

@@ -1,0 +1,135 @@
+"""Six-position sensor calibration against an analytic accelerometer model."""
+import numpy as np
+import pytest
+
+from calibration.board_file import read_board_file, write_board_file
+from calibration.sensor_model import (FACES, GRAVITY_M_S2, PositionStats, SensorCalibrationError, face_of,
+                                      face_vector, fit_min_max, fit_six_position, positions_from_stream)
+from imu_driver.rotations import Rotation
+from imu_driver.sensor_calibration import load_sensor_calibration
+
+G = GRAVITY_M_S2
+
+
+def _board(rng, misalign=0.02):
+    scale = 1 + rng.uniform(-0.03, 0.03, 3)
+    cross = np.eye(3) + (rng.uniform(-misalign, misalign, (3, 3)) * ~np.eye(3, dtype=bool))
+    A = np.diag(scale) @ cross
+    offset = rng.uniform(-0.6, 0.6, 3)        # MPU-6050: up to ±60 mg
+    bias = rng.uniform(-0.3, 0.3, 3)          # rad/s, up to ±20 °/s uncalibrated
+    return A, offset, bias
+
+
+def _faces(A, offset, bias, rng, n=300, accel_noise=0.0, gyro_noise=0.0, tilt_deg=0.0, faces=FACES):
+    out = []
+    for f in faces:
+        up = face_vector(f)
+        if tilt_deg:
+            perp = np.cross(up, rng.normal(size=3))
+            up = Rotation.from_rotvec(np.radians(tilt_deg) * perp / np.linalg.norm(perp)).apply(up)
+        a = (A @ (G * up) + offset) + rng.normal(0, accel_noise, (n, 3)) if accel_noise else \
+            np.tile(A @ (G * up) + offset, (n, 1))
+        g = bias + (rng.normal(0, gyro_noise, (n, 3)) if gyro_noise else np.zeros((n, 3)))
+        out.append(PositionStats.from_samples(f, a, g))
+    return out
+
+
+def _accel_error(fit, A, offset, rng, n=200):
+    """Max calibrated error (m/s²) over random true specific forces of norm g."""
+    v = rng.normal(size=(n, 3))
+    true = G * v / np.linalg.norm(v, axis=1, keepdims=True)
+    cal, _ = fit.apply(true @ A.T + offset, np.zeros(3))
+    return float(np.max(np.linalg.norm(cal - true, axis=1)))
+
+
+def test_face_of():
+    assert face_of([0.1, -9.7, 0.3]) == ("y_down", pytest.approx(np.degrees(np.arctan2(np.hypot(.1, .3), 9.7))))
+    assert [face_of(G * face_vector(f))[0] for f in FACES] == list(FACES)
+
+
+def test_full_fit_recovers_misaligned_board_exactly():
+    rng = np.random.default_rng(0)
+    A, offset, bias = _board(rng)
+    fit = fit_six_position(_faces(A, offset, bias, rng, accel_noise=0.02, gyro_noise=0.002))
+    assert fit.method == "least-squares-full"
+    np.testing.assert_allclose(np.linalg.inv(fit.accel_correction), A, atol=5e-4)
+    np.testing.assert_allclose(fit.accel_offset_m_s2, offset, atol=3e-3)
+    np.testing.assert_allclose(fit.gyro_bias_rad_s, bias, atol=3e-4)
+    assert _accel_error(fit, A, offset, rng) < 0.01
+
+
+def test_least_squares_beats_the_thesis_min_max_formula():
+    rng = np.random.default_rng(1)
+    A, offset, bias = _board(rng, misalign=0.02)
+    pos = _faces(A, offset, bias, rng, accel_noise=0.02)
+    err_ls = _accel_error(fit_six_position(pos), A, offset, rng)
+    err_mm = _accel_error(fit_min_max(pos), A, offset, rng)
+    assert err_ls < 0.01 < 0.1 < err_mm        # 2 % cross-axis: ~0.2 m/s² left by min-max
+
+
+def test_diagonal_model_when_no_misalignment_is_supported():
+    rng = np.random.default_rng(2)
+    A = np.diag([1.01, 0.98, 1.02])
+    pos = _faces(A, np.array([0.2, -0.1, 0.4]), np.zeros(3), rng, accel_noise=0.05)
+    fit = fit_six_position(pos)
+    assert fit.method == "least-squares-diagonal"
+    np.testing.assert_allclose(fit.accel_scale, np.diag(A), atol=2e-3)
+    assert fit_six_position(pos, misalignment="full").method == "least-squares-full"
+
+
+def test_min_max_exact_on_a_diagonal_board():
+    rng = np.random.default_rng(3)
+    A, offset = np.diag([1.02, 0.97, 1.01]), np.array([0.3, -0.2, 0.5])
+    fit = fit_min_max(_faces(A, offset, np.zeros(3), rng))
+    np.testing.assert_allclose(fit.accel_offset_m_s2, offset, atol=1e-9)
+    np.testing.assert_allclose(fit.accel_scale, np.diag(A), atol=1e-9)
+
+
+def test_missing_duplicate_wrong_and_tilted_faces_refused():
+    rng = np.random.default_rng(4)
+    A, offset, bias = _board(rng)
+    with pytest.raises(SensorCalibrationError, match="faces missing: y_down"):
+        fit_six_position(_faces(A, offset, bias, rng, faces=FACES[:5]))
+    pos = _faces(A, offset, bias, rng)
+    wrong = [PositionStats("x_up", p.accel_mean, p.accel_std, p.gyro_mean, p.gyro_std, p.n) if p.face == "y_up"
+             else p for p in pos]
+    with pytest.raises(SensorCalibrationError):
+        fit_six_position(wrong)
+    with pytest.raises(SensorCalibrationError, match="held 15.0° off its axis"):
+        fit_six_position(_faces(np.eye(3), np.zeros(3), bias, rng, tilt_deg=15.0))
+    with pytest.raises(SensorCalibrationError, match="non-finite"):
+        PositionStats.from_samples("x_up", np.full((5, 3), np.nan), np.zeros((5, 3)))
+
+
+def test_stream_split_into_faces():
+    rng = np.random.default_rng(5)
+    A, offset, bias = _board(rng)
+    rate = 100.0
+    chunks_a, chunks_g = [], []
+    for f in FACES:
+        still = np.tile(A @ (G * face_vector(f)) + offset, (300, 1)) + rng.normal(0, 0.02, (300, 3))
+        chunks_a += [still, still[:1] + rng.normal(0, 3.0, (150, 3))]        # then handled/turned over
+        chunks_g += [bias + rng.normal(0, 0.002, (300, 3)), bias + rng.normal(0, 1.0, (150, 3))]
+    pos = positions_from_stream(np.vstack(chunks_a), np.vstack(chunks_g), rate)
+    assert sorted(p.face for p in pos) == sorted(FACES)
+    fit = fit_six_position(pos)
+    assert _accel_error(fit, A, offset, rng) < 0.02
+
+
+def test_board_file_round_trip_through_the_bridge_loader(tmp_path):
+    rng = np.random.default_rng(6)
+    A, offset, bias = _board(rng)
+    pos = _faces(A, offset, bias, rng, accel_noise=0.02, gyro_noise=0.002)
+    fit = fit_six_position(pos)
+    path = str(tmp_path / "board_3.yaml")
+    write_board_file(path, fit, board_id=3, accel_range_g=8, gyro_range_dps=1000, firmware_version="1.2.0",
+                     segment="thigh_r", positions=pos)
+    cal = load_sensor_calibration(path)                   # what can_bridge does
+    assert cal.board_id == 3 and cal.accel_range_g == 8 and cal.gyro_range_dps == 1000
+    a_raw = A @ np.array([0.0, G, 0.0]) + offset
+    a_cal, g_cal = cal.apply(a_raw, bias)
+    np.testing.assert_allclose(a_cal, [0, G, 0], atol=0.01)
+    np.testing.assert_allclose(g_cal, 0, atol=1e-3)
+    _, extra = read_board_file(path)
+    assert extra["firmware_version"] == "1.2.0" and set(extra["faces"]) == set(FACES)
+    assert extra["residuals"]["accel_norm_rms_m_s2"] < 0.01

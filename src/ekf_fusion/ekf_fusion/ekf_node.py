@@ -1,0 +1,263 @@
+"""ROS 2 node: one orientation EKF per IMU (``ros2 run ekf_fusion ekf_node --ros-args -r __ns:=/shank_r``).
+
+Subscribes ``imu/data_raw`` (sensor_msgs/Imu, IMU_QOS) and ``calibration``
+(geometry_msgs/TransformStamped, latched); publishes ``imu/data`` (sensor_msgs/Imu): the
+orientation of the anatomical ``<segment>`` frame in ``world`` (``header.frame_id`` =
+``<segment>``, REP-145: the message's vectors are in that frame), angular velocity
+(bias-corrected) and linear acceleration rotated into the segment frame, and the
+orientation covariance from the filter (rad², about ``world`` axes). ``header.stamp`` is
+copied from the raw sample. Until a calibration arrives nothing is published on
+``imu/data`` and the diagnostic is WARN.
+
+The algorithm lives in :mod:`ekf_fusion.filter` and :mod:`ekf_fusion.segment_frame`;
+this module only converts messages and parameters.
+"""
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+from geometry_msgs.msg import TransformStamped
+from rclpy.node import Node
+from sensor_msgs.msg import Imu
+
+from ekf_fusion.filter import EkfParameters, OrientationEkf, SampleStatus
+from ekf_fusion.segment_frame import OrientationHistory, SegmentFrame
+from imu_driver import contract
+from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, DiagnosticsPublisher, ParameterError,
+                                   declare, quaternion_msg_to_rotation, refuse_read_only_changes,
+                                   rotation_to_quaternion_msg, stamp_to_ns)
+
+# ROS parameter name -> (EkfParameters field, description with units, min, max).
+_FILTER_PARAMETERS = {
+    "gyro_noise_density": ("gyro white noise density, rad/s/√Hz (MPU-6050: 0.005 °/s/√Hz)", 1e-9, 1.0),
+    "accel_noise_density": ("accelerometer white noise density, m/s²/√Hz (MPU-6050: 400 µg/√Hz)", 1e-9, 10.0),
+    "gyro_bias_instability": ("gyro bias random walk, rad/s/√s", 0.0, 1.0),
+    "gyro_scale_error": ("relative gyro scale error after calibration (process noise ∝ rate)", 0.0, 0.5),
+    "body_accel_std_mps2": ("std of segment linear acceleration, m/s² (accelerometer trust)", 0.0, 100.0),
+    "norm_gain": ("accelerometer variance grows with (norm_gain·(|a|−g))²", 0.0, 100.0),
+    "lever_arm_m": ("sensor distance from the rotation centre, m (centripetal term)", 0.0, 5.0),
+    "gravity_mps2": ("local gravity, m/s²", 9.7, 9.9),
+    "rest_gyro_deviation": ("rest detection: max gyro deviation from its mean, rad/s", 1e-4, 1.0),
+    "rest_accel_deviation": ("rest detection: max accelerometer deviation from its mean, m/s²", 1e-3, 10.0),
+    "rest_min_duration_s": ("rest detection: minimum duration, s", 0.05, 60.0),
+    "rest_max_rate": ("rest detection: max bias-corrected rate, rad/s", 1e-4, 1.0),
+    "init_duration_s": ("rest needed to start the filter, s", 0.01, 60.0),
+    "init_timeout_s": ("start without rest (flagged) after this, s", 0.1, 600.0),
+    "max_dt_s": ("a step longer than this is a gap (not integrated), s", 1e-4, 10.0),
+    "gyro_range": ("gyro full scale, rad/s (0 = unknown, no saturation check)", 0.0, 100.0),
+    "accel_range": ("accelerometer full scale, m/s² (0 = unknown)", 0.0, 2000.0),
+}
+
+
+class EkfNode(Node):
+    """Per-IMU orientation EKF; see the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__("ekf_node", **kwargs)
+        default_segment = contract.segment_from_namespace(self.get_namespace())
+        segment = declare(self, "segment", default_segment,
+                          "segment this IMU is strapped to (default: the namespace)", read_only=True)
+        try:
+            self.segment = contract.check_segment(segment)
+        except ValueError as exc:
+            raise ParameterError(f"parameter 'segment': {exc}") from None
+        defaults = EkfParameters()
+        values = {}
+        for name, (description, lo, hi) in _FILTER_PARAMETERS.items():
+            values[name] = declare(self, name, float(getattr(defaults, name)), description,
+                                   read_only=True, min_value=lo, max_value=hi)
+        values["rest_bias_update"] = declare(self, "rest_bias_update", defaults.rest_bias_update,
+                                             "estimate the gyro bias from rest (zero-rate update)",
+                                             read_only=True)
+        self.history_s = declare(self, "history_s", 120.0,
+                                 "how far back the calibration's reference instant can be found, s",
+                                 read_only=True, min_value=1.0, max_value=3600.0)
+        self.silence_timeout_s = declare(self, "silence_timeout_s", 1.0,
+                                         "no sample for this long is an ERROR diagnostic, s",
+                                         min_value=0.01, max_value=60.0)
+        diagnostics_period_s = declare(self, "diagnostics_period_s", 1.0, "diagnostics period, s",
+                                       read_only=True, min_value=0.05, max_value=60.0)
+        try:
+            self.params = EkfParameters(**values)
+        except ValueError as exc:
+            raise ParameterError(str(exc)) from None
+        refuse_read_only_changes(self, ["segment", "history_s", "diagnostics_period_s",
+                                        "rest_bias_update", *_FILTER_PARAMETERS])
+
+        self.ekf = OrientationEkf(self.params)
+        self.history = OrientationHistory(self.history_s)
+        self.frame = None            # SegmentFrame once a calibration arrived
+        self.calibration_rejected = 0
+        self.calibration_problem = ""
+        self.published = 0
+        self._window_first = None    # (stamp, count) for the rate over the diagnostics period
+        self._window_count = 0
+        self._last_rx_ns = None
+        self._last_stamp_s = None
+        self._reported = dict(self.ekf.counts)
+
+        self.pub = self.create_publisher(Imu, contract.TOPIC_IMU, IMU_QOS)
+        self.create_subscription(Imu, contract.TOPIC_IMU_RAW, self._on_imu, IMU_QOS)
+        self.create_subscription(TransformStamped, contract.TOPIC_CALIBRATION, self._on_calibration,
+                                 CALIBRATION_QOS)
+        self.diagnostics = DiagnosticsPublisher(self, contract.imu_frame(self.segment), diagnostics_period_s)
+        self.diagnostics.add_task("orientation", self._diagnose)
+        self.get_logger().info(
+            f"EKF for '{self.segment}': gyro noise {self.params.gyro_noise_density:.2e} rad/s/√Hz, "
+            f"accel noise {self.params.accel_noise_density:.2e} m/s²/√Hz, body accel std "
+            f"{self.params.body_accel_std_mps2} m/s², g {self.params.gravity_mps2} m/s², ranges "
+            f"±{math.degrees(self.params.gyro_range):.0f} °/s ±{self.params.accel_range / 9.80665:.0f} g, "
+            f"history {self.history_s} s; waiting for '{contract.TOPIC_CALIBRATION}'")
+
+    # -- callbacks ----------------------------------------------------------------------
+    def _on_calibration(self, msg: TransformStamped) -> None:
+        expected_child = contract.imu_frame(self.segment)
+        problem = ""
+        if msg.header.frame_id != self.segment or msg.child_frame_id != expected_child:
+            problem = (f"calibration frames '{msg.header.frame_id}'→'{msg.child_frame_id}', expected "
+                       f"'{self.segment}'→'{expected_child}'")
+        else:
+            q = msg.transform.rotation
+            norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+            if not math.isfinite(norm) or abs(norm - 1.0) > 1e-3:
+                problem = f"calibration quaternion is not unit (|q| = {norm})"
+        if problem:
+            self.calibration_rejected += 1
+            self.calibration_problem = problem
+            self.get_logger().error(f"rejected calibration: {problem}")
+            return
+        segment_from_sensor = quaternion_msg_to_rotation(msg.transform.rotation)
+        reference_s = stamp_to_ns(msg.header.stamp) * 1e-9
+        self.frame = SegmentFrame(segment_from_sensor, reference_s)
+        self.calibration_problem = ""
+        if len(self.history):
+            self.frame.resolve(self.history)
+            self._log_resolution()
+        else:
+            self.get_logger().info(f"calibration received (reference {reference_s:.3f} s); "
+                                   "waiting for the filter's first estimate")
+
+    def _log_resolution(self):
+        msg = (f"heading offset {math.degrees(self.frame.heading_offset):.1f}° from the estimate at "
+               f"{self.frame.reference_time:.3f} s ({self.frame.lookup})")
+        if self.frame.reference_flagged:
+            self.get_logger().warn(msg)
+        else:
+            self.get_logger().info(msg)
+
+    def _on_imu(self, msg: Imu) -> None:
+        self._last_rx_ns = self.get_clock().now().nanoseconds
+        t_s = stamp_to_ns(msg.header.stamp) * 1e-9
+        av, la = msg.angular_velocity, msg.linear_acceleration
+        gyro = np.array([av.x, av.y, av.z])
+        accel = np.array([la.x, la.y, la.z])
+        q = self.ekf.update(t_s, gyro, accel)
+        status = self.ekf.status
+        if status in (SampleStatus.NON_FINITE, SampleStatus.OUT_OF_ORDER):
+            self.get_logger().warn(f"rejected {status} sample at {t_s:.3f} s", throttle_duration_sec=5.0)
+            return
+        if status == SampleStatus.GAP:
+            self.get_logger().warn(f"gap in the IMU stream before {t_s:.3f} s (not integrated)",
+                                   throttle_duration_sec=5.0)
+        self._count_rate(t_s)
+        if not self.ekf.initialised:
+            return
+        self.history.add(t_s, q)
+        if self.frame is None:
+            return
+        if not self.frame.resolved:
+            self.frame.resolve(self.history)
+            self._log_resolution()
+        self._publish(msg, q, gyro, accel)
+
+    def _publish(self, raw: Imu, q_ekfworld_sensor, gyro, accel) -> None:
+        out = Imu()
+        out.header.stamp = raw.header.stamp
+        out.header.frame_id = self.segment
+        rotation_to_quaternion_msg(self.frame.world_from_segment(q_ekfworld_sensor), out.orientation)
+        cov = self.frame.covariance_in_world(self.ekf.attitude_covariance_world())
+        out.orientation_covariance = [float(v) for v in cov.ravel()]
+        rate = self.frame.vector_in_segment(gyro - self.ekf.bias)
+        acc = self.frame.vector_in_segment(accel)
+        out.angular_velocity.x, out.angular_velocity.y, out.angular_velocity.z = (float(v) for v in rate)
+        out.linear_acceleration.x, out.linear_acceleration.y, out.linear_acceleration.z = (float(v) for v in acc)
+        r = self.frame.segment_from_sensor.as_matrix()
+        out.angular_velocity_covariance = _rotated_covariance(raw.angular_velocity_covariance, r)
+        out.linear_acceleration_covariance = _rotated_covariance(raw.linear_acceleration_covariance, r)
+        self.pub.publish(out)
+        self.published += 1
+
+    def _count_rate(self, t_s: float) -> None:
+        if self._window_first is None:
+            self._window_first = t_s
+            self._window_count = 0
+        else:
+            self._window_count += 1
+        self._last_stamp_s = t_s
+
+    # -- diagnostics --------------------------------------------------------------------
+    def _diagnose(self):
+        counts = self.ekf.counts
+        rate = 0.0
+        if self._window_first is not None and self._last_stamp_s is not None and self._last_stamp_s > self._window_first:
+            rate = self._window_count / (self._last_stamp_s - self._window_first)
+        self._window_first, self._window_count = self._last_stamp_s, 0
+        new_rejects = {k: counts[k] - self._reported.get(k, 0)
+                       for k in ("non_finite", "out_of_order", "gap", "gyro_saturated", "accel_saturated")}
+        self._reported = dict(counts)
+        values = {
+            "segment": self.segment,
+            "sample_rate_hz": f"{rate:.1f}",
+            "samples": counts["samples"],
+            "published": self.published,
+            "rejected_non_finite": counts["non_finite"],
+            "rejected_out_of_order": counts["out_of_order"],
+            "gaps": counts["gap"],
+            "gyro_saturated": counts["gyro_saturated"],
+            "accel_saturated": counts["accel_saturated"],
+            "initialised": self.ekf.initialised,
+            "initialised_at_rest": self.ekf.initialised_at_rest,
+            "gyro_bias_dps": " ".join(f"{math.degrees(b):.3f}" for b in self.ekf.bias),
+            "accel_trust": f"{self.ekf.accel_trust:.3f}",
+            "at_rest": self.ekf.at_rest,
+            "calibration": "none" if self.frame is None else f"reference {self.frame.reference_time:.3f} s",
+            "heading_reference": "n/a" if self.frame is None else self.frame.lookup,
+            "calibrations_rejected": self.calibration_rejected,
+        }
+        silent = (self._last_rx_ns is None
+                  or (self.get_clock().now().nanoseconds - self._last_rx_ns) * 1e-9 > self.silence_timeout_s)
+        if silent:
+            return DiagnosticsPublisher.ERROR, f"no IMU samples on {contract.TOPIC_IMU_RAW}", values
+        if self.calibration_problem and self.frame is None:
+            return DiagnosticsPublisher.ERROR, f"{self.calibration_problem}; imu/data not published", values
+        if self.frame is None:
+            return DiagnosticsPublisher.WARN, "waiting for calibration: imu/data not published", values
+        if not self.ekf.initialised:
+            return DiagnosticsPublisher.WARN, "waiting for the sensor to rest to initialise", values
+        problems = [f"{n} {k.replace('_', ' ')}" for k, n in new_rejects.items() if n]
+        if self.frame.reference_flagged:
+            problems.append(f"heading: {self.frame.lookup}")
+        if not self.ekf.initialised_at_rest:
+            problems.append("started without rest")
+        if problems:
+            return DiagnosticsPublisher.WARN, "; ".join(problems), values
+        return DiagnosticsPublisher.OK, "tracking", values
+
+
+def _rotated_covariance(cov, r: np.ndarray):
+    """Rotate a row-major 3×3 covariance into the segment frame; keep the −1 'unknown' marker."""
+    c = np.asarray(cov, dtype=float).reshape(3, 3)
+    if c[0, 0] < 0.0 or not np.all(np.isfinite(c)):
+        return [float(v) for v in np.asarray(cov, dtype=float)]
+    return [float(v) for v in (r @ c @ r.T).ravel()]
+
+
+def main(args=None):
+    from imu_driver.ros_common import run_node
+    sys.exit(run_node(EkfNode, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,140 @@
+"""From the EKF's sensor orientation to the anatomical segment's orientation in ``world``.
+
+The EKF estimates ``q_ekfworld_sensor``: gravity-aligned, heading arbitrary (zero at its own
+start). The calibration gives ``q_segment_sensor`` (sensor in the segment frame) and the
+reference instant ``t_ref`` at which every segment frame is parallel to ``world``. So::
+
+    q_world_segment = Rz(−h) · q_ekfworld_sensor · q_segment_sensor⁻¹
+
+with ``h`` the heading of ``q_ekfworld_sensor(t_ref) · q_segment_sensor⁻¹`` (the segment's
+heading in the EKF world at the reference instant): at ``t_ref`` the result has zero
+heading, as ``world`` requires. ``q_ekfworld_sensor(t_ref)`` comes from a bounded history
+of the filter's own estimates (:class:`OrientationHistory`); a reference instant before the
+history or after its newest entry uses the nearest entry and is flagged.
+
+Plain numpy/scipy; rotations are scipy ``Rotation`` or (4,) w,x,y,z arrays as in
+:mod:`imu_driver.rotations`.
+"""
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from imu_driver.rotations import heading_of, rotation_from_wxyz, rotation_to_wxyz
+
+__all__ = ["OrientationHistory", "SegmentFrame", "ReferenceLookup"]
+
+
+class ReferenceLookup:
+    """How the reference instant was found in the history (stable strings for diagnostics)."""
+    INTERPOLATED = "interpolated"
+    BEFORE_HISTORY = "reference older than the history: nearest (oldest) estimate used"
+    IN_FUTURE = "reference newer than the latest estimate: nearest (latest) estimate used"
+    EMPTY = "no estimate in the history yet"
+
+
+class OrientationHistory:
+    """Ring buffer of (stamp s, q_wxyz) covering the last ``duration_s`` seconds of estimates."""
+
+    def __init__(self, duration_s: float = 120.0):
+        if not duration_s > 0.0:
+            raise ValueError(f"history duration must be > 0 s, got {duration_s!r}")
+        self.duration_s = float(duration_s)
+        self._entries = deque()
+
+    def __len__(self):
+        return len(self._entries)
+
+    def add(self, stamp_s: float, q_wxyz: np.ndarray) -> None:
+        """Append an estimate; stamps must increase (older or equal ones are ignored)."""
+        if self._entries and stamp_s <= self._entries[-1][0]:
+            return
+        self._entries.append((float(stamp_s), np.array(q_wxyz, dtype=float)))
+        while self._entries and stamp_s - self._entries[0][0] > self.duration_s:
+            self._entries.popleft()
+
+    @property
+    def span(self):
+        """(oldest, newest) stamp in s, or None when empty."""
+        return (self._entries[0][0], self._entries[-1][0]) if self._entries else None
+
+    def lookup(self, stamp_s: float):
+        """``(Rotation, how)`` at ``stamp_s``: slerp between neighbours, or the nearest end, flagged."""
+        if not self._entries:
+            return None, ReferenceLookup.EMPTY
+        oldest, newest = self.span
+        if stamp_s < oldest:
+            return rotation_from_wxyz(self._entries[0][1]), ReferenceLookup.BEFORE_HISTORY
+        if stamp_s > newest:
+            return rotation_from_wxyz(self._entries[-1][1]), ReferenceLookup.IN_FUTURE
+        stamps = np.fromiter((e[0] for e in self._entries), dtype=float, count=len(self._entries))
+        i = int(np.searchsorted(stamps, stamp_s))
+        if stamps[i] == stamp_s or i == 0:
+            return rotation_from_wxyz(self._entries[i][1]), ReferenceLookup.INTERPOLATED
+        pair = rotation_from_wxyz(np.stack([self._entries[i - 1][1], self._entries[i][1]]))
+        return Slerp(stamps[i - 1:i + 1], pair)([stamp_s])[0], ReferenceLookup.INTERPOLATED
+
+
+class SegmentFrame:
+    """Heading offset and ``q_world_segment`` for one calibrated sensor.
+
+    ``segment_from_sensor``: Rotation ``q_segment_sensor``; ``reference_time`` s (same clock
+    as the sample stamps). Call :meth:`resolve` once the history can answer, then
+    :meth:`world_from_segment` per estimate.
+    """
+
+    def __init__(self, segment_from_sensor: Rotation, reference_time: float):
+        self.segment_from_sensor = segment_from_sensor
+        self.sensor_from_segment = segment_from_sensor.inv()
+        self.reference_time = float(reference_time)
+        self.heading_offset = None  # rad
+        self.lookup = ReferenceLookup.EMPTY
+        self._correction = None
+
+    @property
+    def resolved(self) -> bool:
+        return self.heading_offset is not None
+
+    @property
+    def reference_flagged(self) -> bool:
+        """True when the reference instant was outside the history (nearest estimate used)."""
+        return self.resolved and self.lookup != ReferenceLookup.INTERPOLATED
+
+    def resolve(self, history: OrientationHistory) -> bool:
+        """Fix the heading offset from the estimate at the reference instant; False if empty."""
+        ekfworld_from_sensor, how = history.lookup(self.reference_time)
+        self.lookup = how
+        if ekfworld_from_sensor is None:
+            return False
+        self.resolve_with(ekfworld_from_sensor, how)
+        return True
+
+    def resolve_with(self, ekfworld_from_sensor_at_reference: Rotation,
+                     how: str = ReferenceLookup.INTERPOLATED) -> None:
+        """Fix the heading offset from a given estimate at the reference instant."""
+        segment_in_ekfworld = ekfworld_from_sensor_at_reference * self.sensor_from_segment
+        self.heading_offset = float(heading_of(segment_in_ekfworld))
+        self.lookup = how
+        self._correction = Rotation.from_euler("z", -self.heading_offset)
+
+    def world_from_segment(self, ekfworld_from_sensor) -> Rotation:
+        """``Rz(−h) · q_ekfworld_sensor · q_segment_sensor⁻¹`` (Rotation, one or N)."""
+        if not self.resolved:
+            raise RuntimeError("SegmentFrame.resolve() has not found the reference estimate yet")
+        if not isinstance(ekfworld_from_sensor, Rotation):
+            ekfworld_from_sensor = rotation_from_wxyz(ekfworld_from_sensor)
+        return self._correction * ekfworld_from_sensor * self.sensor_from_segment
+
+    def world_from_segment_wxyz(self, q_ekfworld_sensor_wxyz) -> np.ndarray:
+        return rotation_to_wxyz(self.world_from_segment(q_ekfworld_sensor_wxyz))
+
+    def covariance_in_world(self, attitude_cov_ekfworld: np.ndarray) -> np.ndarray:
+        """Rotate a 3×3 attitude covariance about EKF-world axes to ``world`` axes (rad²)."""
+        rz = self._correction.as_matrix()
+        return rz @ attitude_cov_ekfworld @ rz.T
+
+    def vector_in_segment(self, v_sensor: np.ndarray) -> np.ndarray:
+        """A sensor-frame vector (e.g. rate, specific force) expressed in the segment frame."""
+        return self.segment_from_sensor.apply(v_sensor)

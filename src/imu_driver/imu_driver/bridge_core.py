@@ -1,0 +1,422 @@
+"""Host side of the CAN protocol for one board: frame assembly, counters, scaling,
+covariances and the sample-counter → host-time mapping. No rclpy, no ``*_msgs``.
+
+Units: accelerations in m/s² (specific force, +g up at rest), angular rates in
+rad/s, times in seconds of the host's wall clock (``time.time()`` base, which is the
+ROS system clock), sensor frame as printed on the MPU-6050.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from imu_driver.firmware import marcha_codec as codec
+from imu_driver.firmware import mpu6050
+
+G = 9.80665
+# MPU-6050 datasheet (PS-MPU-6000A rev 3.4), typical values.
+ACCEL_NOISE_PSD_G_PER_SQRT_HZ = 400e-6
+GYRO_NOISE_PSD_DPS_PER_SQRT_HZ = 0.005
+# Uncalibrated: initial tolerances, taken as 2 sigma (datasheet gives them as ranges).
+ACCEL_ZERO_G_TOLERANCE_G = 0.08         # ±50 mg x/y, ±80 mg z: the larger for all axes
+ACCEL_SENSITIVITY_TOLERANCE = 0.03      # ±3 %
+GYRO_ZRO_TOLERANCE_DPS = 20.0           # ±20 °/s at 25 °C
+
+
+def nominal_scales(accel_range_g: int, gyro_range_dps: int):
+    """(m/s² per count, rad/s per count) for the full-scale settings (datasheet sensitivities)."""
+    return G / mpu6050.ACCEL_LSB_PER_G[accel_range_g], math.radians(1.0 / mpu6050.GYRO_LSB_PER_DPS[gyro_range_dps])
+
+
+def noise_variances(accel_range_g: int, gyro_range_dps: int, dlpf_cfg: int, calibrated: bool,
+                    accel_residual_std: float | None = None, gyro_residual_std: float | None = None):
+    """Per-axis variances (accel (m/s²)², gyro (rad/s)²) of one sample.
+
+    White noise from the datasheet PSD over the DLPF's noise bandwidth (first-order
+    approximation: π/2 × the -3 dB bandwidth), plus quantisation; without a sensor
+    calibration the offset/sensitivity tolerances are added (they are not white, but
+    a consumer must not trust the raw values more than that).
+    """
+    bw_a, bw_g = mpu6050.DLPF_BANDWIDTH_HZ[dlpf_cfg]
+    sa, sg = nominal_scales(accel_range_g, gyro_range_dps)
+    var_a = (ACCEL_NOISE_PSD_G_PER_SQRT_HZ * G) ** 2 * bw_a * math.pi / 2 + sa ** 2 / 12
+    var_g = math.radians(GYRO_NOISE_PSD_DPS_PER_SQRT_HZ) ** 2 * bw_g * math.pi / 2 + sg ** 2 / 12
+    if calibrated:
+        var_a += (accel_residual_std or 0.0) ** 2
+        var_g += (gyro_residual_std or 0.0) ** 2
+    else:
+        var_a += (ACCEL_ZERO_G_TOLERANCE_G * G / 2) ** 2 + (ACCEL_SENSITIVITY_TOLERANCE * G / 2) ** 2
+        var_g += math.radians(GYRO_ZRO_TOLERANCE_DPS / 2) ** 2
+    return var_a, var_g
+
+
+class SampleClock:
+    """Maps the rig's sample counter ``k`` (SYNC counter) onto host time.
+
+    Model: ``t(k) = a + p·k`` with the board-crystal period ``p`` (drift included).
+    Frames reach the host late by a positive, jittery latency, so the line is fit
+    through the *lower envelope* of the receive times: the earliest receive time of
+    each window of ``window_s`` (SYNC frames are the earliest of a sample), the last
+    ``history_windows`` minima, least squares. Output stamps follow the fit like a
+    PLL: each sample removes ``slew_gain`` of the remaining error, at most
+    ``max_slew_s``, so corrections never show up as interval jitter (a 5 ms start-up
+    error is gone in ~2 s with interval deviations ≤ 50 µs). Until the first fit
+    (acquisition, ~2 windows) the limits are ``acquire_slew_s``/``acquire_gain``, so a
+    late first frame does not bias the first seconds. A jump larger than
+    ``step_threshold_s`` (host clock step, rig restart) is applied at once and
+    counted in ``steps``.
+    """
+
+    def __init__(self, nominal_period_s: float, window_s: float = 0.5, history_windows: int = 40,
+                 max_slew_s: float = 50e-6, slew_gain: float = 0.02, step_threshold_s: float = 0.05,
+                 acquire_slew_s: float = 500e-6, acquire_gain: float = 0.2):
+        self.nominal_period_s = nominal_period_s
+        self.window_s = window_s
+        self.history_windows = history_windows
+        self.max_slew_s = max_slew_s
+        self.slew_gain = slew_gain
+        self.acquire_slew_s = acquire_slew_s
+        self.acquire_gain = acquire_gain
+        self.step_threshold_s = step_threshold_s
+        self.steps = 0
+        self.reset()
+
+    def reset(self, nominal_period_s: float | None = None) -> None:
+        if nominal_period_s is not None:
+            self.nominal_period_s = nominal_period_s
+        self._points_k: list = []
+        self._points_t: list = []
+        self._win_start_k = None
+        self._win_min = None            # (k, t) earliest in the current window
+        self._a = None
+        self._p = self.nominal_period_s
+        self._last_k = None
+        self._last_stamp = None
+
+    def _restart_fit(self) -> None:
+        self._points_k, self._points_t = [], []
+        self._a = None
+        self._p = self.nominal_period_s
+
+    @property
+    def acquiring(self) -> bool:
+        """True until the first envelope fit (stamps may still slew fast)."""
+        return len(self._points_k) < 2
+
+    @property
+    def period_s(self) -> float:
+        return self._p
+
+    def observe(self, k: int, rx_time_s: float) -> None:
+        """A frame of sample ``k`` was received at ``rx_time_s`` (host clock, s)."""
+        if not math.isfinite(rx_time_s):
+            return
+        if self._a is not None and rx_time_s - (self._a + self._p * k) < -self.step_threshold_s:
+            self._restart_fit()          # earlier than the envelope allows: the host clock stepped back
+        if self._a is None:
+            self._a = rx_time_s - self._p * k
+        elif rx_time_s - self._p * k < self._a and len(self._points_k) < 2:
+            self._a = rx_time_s - self._p * k    # tighten the envelope before the first fit
+        if self._win_start_k is None:
+            self._win_start_k = k
+        if self._win_min is None or rx_time_s - self._p * k < self._win_min[1] - self._p * self._win_min[0]:
+            self._win_min = (k, rx_time_s)
+        if (k - self._win_start_k) * self.nominal_period_s >= self.window_s:
+            wk, wt = self._win_min
+            if wt - (self._a + self._p * wk) > self.step_threshold_s:
+                # A whole window later than the envelope: clock stepped forward (or the rig
+                # paused); the old history no longer describes the mapping.
+                self._restart_fit()
+                self._a = wt - self._p * wk
+            self._points_k.append(self._win_min[0])
+            self._points_t.append(self._win_min[1])
+            del self._points_k[:-self.history_windows]
+            del self._points_t[:-self.history_windows]
+            self._win_start_k, self._win_min = k, None
+            self._fit()
+
+    def _fit(self) -> None:
+        if len(self._points_k) < 2:
+            return
+        k = np.asarray(self._points_k, dtype=float)
+        t = np.asarray(self._points_t, dtype=float)
+        k0, t0 = k[0], t[0]
+        kk, tt = k - k0, t - t0
+        if len(k) >= 4 and kk[-1] * self.nominal_period_s >= 4 * self.window_s:
+            p = float(np.dot(kk - kk.mean(), tt - tt.mean()) / np.dot(kk - kk.mean(), kk - kk.mean()))
+            # A board crystal is within a few hundred ppm; reject fits that are not.
+            if abs(p / self.nominal_period_s - 1.0) > 0.01:
+                p = self._p
+        else:
+            p = self._p
+        # Offset: the line of slope p lying on the lower envelope of the minima.
+        a = float(np.min(tt - p * kk) + t0 - p * k0)
+        self._p, self._a = p, a
+
+    def stamp(self, k: int) -> float:
+        """Host time (s) of sample ``k``; call with increasing ``k``."""
+        target = self._a + self._p * k if self._a is not None else float("nan")
+        if self._last_k is None or k <= self._last_k:
+            out = target
+        else:
+            n = k - self._last_k
+            pred = self._last_stamp + self._p * n
+            err = target - pred
+            if abs(err) > self.step_threshold_s:
+                self.steps += 1
+                out = target
+            else:
+                acquiring = len(self._points_k) < 2
+                lim = (self.acquire_slew_s if acquiring else self.max_slew_s) * n
+                gain = min(1.0, (self.acquire_gain if acquiring else self.slew_gain) * n)
+                out = pred + max(-lim, min(lim, err * gain))
+        self._last_k, self._last_stamp = k, out
+        return out
+
+
+class Sample:
+    """One assembled sample: counter index, stamp (s, host clock: SYNC time minus the DLPF
+    delay when compensated), raw counts, SI values."""
+
+    __slots__ = ("index", "stamp_s", "accel_counts", "gyro_counts", "accel", "gyro",
+                 "accel_var", "gyro_var", "saturated")
+
+    def __init__(self, index, stamp_s, accel_counts, gyro_counts, accel, gyro, accel_var, gyro_var, saturated):
+        self.index = index
+        self.stamp_s = stamp_s
+        self.accel_counts = accel_counts
+        self.gyro_counts = gyro_counts
+        self.accel = accel
+        self.gyro = gyro
+        self.accel_var = accel_var
+        self.gyro_var = gyro_var
+        self.saturated = saturated
+
+
+COUNTER_NAMES = ("frames", "samples", "dropped_samples", "duplicates", "out_of_order", "malformed_frames",
+                 "unknown_ids", "orphan_accel", "orphan_gyro", "saturated_samples", "waiting_for_config",
+                 "sync_frames", "heartbeats", "rig_restarts", "other_board_frames")
+
+_SAT_HI, _SAT_LO = 32767, -32768
+_RECENT = 256
+
+
+class BoardStream:
+    """Decodes and assembles the frames of one board (plus SYNC) into :class:`Sample`.
+
+    ``handle(can_id, data, rx_time_s)`` never raises for bad input: every problem is
+    counted in :attr:`counters` (keys :data:`COUNTER_NAMES`) and the frame dropped.
+    Samples are returned in strictly increasing ``index``; a missing index is a
+    dropped sample. Until the board's CONFIG or STATUS frame told the ranges, samples
+    are not published (``waiting_for_config``): scaling with guessed ranges would give
+    values that look valid and are not.
+    """
+
+    def __init__(self, board_id: int, expected_rate_hz: float = 100.0, calibration=None, clock=None,
+                 compensate_filter_delay: bool = True):
+        codec.check_board_id(board_id)
+        self.board_id = board_id
+        # The DLPF delays the measured signal (datasheet: 4.8 ms at DLPF_CFG 3); stamping
+        # sample k at SYNC time minus that delay makes the stamp the time the motion happened.
+        self.compensate_filter_delay = compensate_filter_delay
+        self.filter_delay_s = 0.0
+        self.calibration = calibration
+        self.calibration_applied = False
+        self.counters = dict.fromkeys(COUNTER_NAMES, 0)
+        self.clock = clock or SampleClock(1.0 / expected_rate_hz)
+        self.expected_rate_hz = expected_rate_hz
+        self.accel_range_g = None
+        self.gyro_range_dps = None
+        self.rate_hz = None
+        self.dlpf_cfg = None
+        self.config_source = None       # 'config' or 'status'
+        self.firmware_version = None
+        self.status_flags = 0
+        self.board_i2c_errors = 0
+        self.board_can_errors = 0
+        self._last_board_err = None
+        self.last_heartbeat_s = None
+        self.events: list = []          # (kind, text) for the node to log (throttled there)
+        self._pending_accel: dict = {}
+        self._last_index = None          # last published
+        self._recent = set()
+        self._sync_index = None
+        self._scale = None
+
+    # --- configuration ---------------------------------------------------------------
+    def _set_ranges(self, accel_range_g, gyro_range_dps, rate_hz, dlpf_cfg, source):
+        changed = (accel_range_g, gyro_range_dps, rate_hz) != (self.accel_range_g, self.gyro_range_dps, self.rate_hz)
+        if changed and self.accel_range_g is not None:
+            self.events.append(("reconfigured", f"board {self.board_id} now reports ±{accel_range_g} g, "
+                                f"±{gyro_range_dps} °/s, {rate_hz} Hz"))
+        if changed or self.dlpf_cfg is None:
+            self.accel_range_g, self.gyro_range_dps, self.rate_hz = accel_range_g, gyro_range_dps, rate_hz
+            self.dlpf_cfg = dlpf_cfg if dlpf_cfg is not None else mpu6050.dlpf_for_rate(rate_hz)
+            self.config_source = source
+            self._update_scaling()
+            if abs(1.0 / rate_hz - self.clock.nominal_period_s) > 1e-9:
+                self.clock.reset(1.0 / rate_hz)
+        elif source == "config" and dlpf_cfg != self.dlpf_cfg:
+            self.dlpf_cfg = dlpf_cfg
+            self.config_source = source
+            self._update_scaling()
+
+    def _update_scaling(self):
+        cal = self.calibration
+        usable = (cal is not None and cal.accel_range_g == self.accel_range_g
+                  and cal.gyro_range_dps == self.gyro_range_dps)
+        if cal is not None and not usable:
+            self.events.append(("calibration_mismatch",
+                                f"calibration {cal.source} was made at ±{cal.accel_range_g} g/±{cal.gyro_range_dps} °/s "
+                                f"but the board runs ±{self.accel_range_g} g/±{self.gyro_range_dps} °/s: not applied"))
+        self.calibration_applied = usable
+        if self.compensate_filter_delay:
+            self.filter_delay_s = sum(mpu6050.DLPF_DELAY_MS[self.dlpf_cfg]) / 2 * 1e-3
+        sa, sg = nominal_scales(self.accel_range_g, self.gyro_range_dps)
+        var_a, var_g = noise_variances(self.accel_range_g, self.gyro_range_dps, self.dlpf_cfg, usable,
+                                       cal.accel_residual_std_mps2 if usable else None,
+                                       cal.gyro_residual_std_radps if usable else None)
+        sat_var_a = (self.accel_range_g * G) ** 2
+        sat_var_g = math.radians(self.gyro_range_dps) ** 2
+        self._scale = (sa, sg, var_a, var_g, sat_var_a, sat_var_g)
+
+    # --- frames --------------------------------------------------------------------------
+    def _index_of(self, seq16):
+        ref = self._sync_index if self._sync_index is not None else self._last_index
+        return seq16 if ref is None else codec.unwrap16(seq16, ref)
+
+    def handle(self, can_id: int, data, rx_time_s: float):
+        c = self.counters
+        c["frames"] += 1
+        try:
+            frame = codec.decode(can_id, bytes(data))
+        except codec.DecodeError as exc:
+            if str(exc).startswith("unknown id"):
+                c["unknown_ids"] += 1
+            else:
+                c["malformed_frames"] += 1
+            return None
+        kind, board = frame[0], frame[1]
+        if kind == codec.KIND_SYNC:
+            return self._on_sync(frame[2], rx_time_s)
+        if board != self.board_id:
+            c["other_board_frames"] += 1
+            return None
+        if kind == codec.KIND_ACCEL:
+            return self._on_accel(frame, rx_time_s)
+        if kind == codec.KIND_GYRO:
+            return self._on_gyro(frame)
+        if kind == codec.KIND_CONFIG:
+            _, _, _ver, a_rng, g_rng, rate, dlpf, _flags = frame
+            self._set_ranges(a_rng, g_rng, rate, dlpf, "config")
+            return None
+        # STATUS
+        _, _, major, minor, a_rng, g_rng, flags, rate, i2c_err, can_err = frame
+        c["heartbeats"] += 1
+        self.last_heartbeat_s = rx_time_s
+        self.firmware_version = f"{major}.{minor}"
+        self.status_flags = flags
+        if self._last_board_err is not None:
+            self.board_i2c_errors += (i2c_err - self._last_board_err[0]) & 0xFFFF
+            self.board_can_errors += (can_err - self._last_board_err[1]) & 0xFFFF
+        else:
+            self.board_i2c_errors, self.board_can_errors = i2c_err, can_err
+        self._last_board_err = (i2c_err, can_err)
+        if self.config_source != "config":
+            self._set_ranges(a_rng, g_rng, rate, None, "status")
+        return None
+
+    def _on_sync(self, counter30, rx_time_s):
+        self.counters["sync_frames"] += 1
+        mask, half = codec.SYNC_COUNTER_MASK, (codec.SYNC_COUNTER_MASK + 1) // 2
+        if self._sync_index is None:
+            index = counter30
+        else:
+            index = self._sync_index + ((counter30 - self._sync_index) & mask)
+            back = (self._sync_index - counter30) & mask
+            if 0 < back < half and back > 2 * max(self.rate_hz or self.expected_rate_hz, 1):
+                # The counter went back by more than ~2 s: the main board restarted.
+                self.counters["rig_restarts"] += 1
+                self.events.append(("rig_restart", f"SYNC counter went back to {counter30}: rig restarted"))
+                self._pending_accel.clear()
+                self._last_index = None
+                self._recent.clear()
+                self.clock.reset()
+                self._sync_index = None
+                index = counter30
+            elif 0 < back < half:
+                self.counters["out_of_order"] += 1
+                return None
+        self._sync_index = max(index, self._sync_index or index)
+        self.clock.observe(index, rx_time_s)
+        return None
+
+    def _seen(self, index):
+        return self._last_index is not None and index <= self._last_index
+
+    def _on_accel(self, frame, rx_time_s):
+        c = self.counters
+        index = self._index_of(frame[2])
+        if self._seen(index):
+            c["duplicates" if index in self._recent else "out_of_order"] += 1
+            return None
+        if index in self._pending_accel:
+            c["duplicates"] += 1
+            return None
+        if self._sync_index is None:
+            self.clock.observe(index, rx_time_s)   # no SYNC heard (yet): sample frames bound the clock
+        self._pending_accel[index] = (frame[3], frame[4], frame[5])
+        if len(self._pending_accel) > 4:
+            for old in sorted(self._pending_accel)[:-4]:
+                del self._pending_accel[old]
+                c["orphan_accel"] += 1
+        return None
+
+    def _on_gyro(self, frame):
+        c = self.counters
+        index = self._index_of(frame[2])
+        if self._seen(index):
+            c["duplicates" if index in self._recent else "out_of_order"] += 1
+            return None
+        accel = self._pending_accel.pop(index, None)
+        if accel is None:
+            c["orphan_gyro"] += 1
+            return None
+        for old in [k for k in self._pending_accel if k < index]:
+            del self._pending_accel[old]
+            c["orphan_accel"] += 1
+        if self._scale is None:
+            c["waiting_for_config"] += 1
+            return None
+        gyro = (frame[3], frame[4], frame[5])
+        if self._last_index is not None and index > self._last_index + 1:
+            c["dropped_samples"] += index - self._last_index - 1
+        self._last_index = index
+        self._recent.add(index)
+        if len(self._recent) > _RECENT:
+            self._recent = {k for k in self._recent if k > index - _RECENT // 2}
+        c["samples"] += 1
+        return self._convert(index, accel, gyro)
+
+    def _convert(self, index, accel_counts, gyro_counts):
+        sa, sg, var_a, var_g, sat_var_a, sat_var_g = self._scale
+        accel = np.array(accel_counts, dtype=float) * sa
+        gyro = np.array(gyro_counts, dtype=float) * sg
+        if self.calibration_applied:
+            accel, gyro = self.calibration.apply(accel, gyro)
+        accel_var = np.full(3, var_a)
+        gyro_var = np.full(3, var_g)
+        sat = False
+        for i in range(3):
+            # A clipped axis is not a measurement of the true value: say so in its variance.
+            if accel_counts[i] >= _SAT_HI or accel_counts[i] <= _SAT_LO:
+                accel_var[i] = sat_var_a
+                sat = True
+            if gyro_counts[i] >= _SAT_HI or gyro_counts[i] <= _SAT_LO:
+                gyro_var[i] = sat_var_g
+                sat = True
+        if sat:
+            self.counters["saturated_samples"] += 1
+        return Sample(index, self.clock.stamp(index) - self.filter_delay_s, accel_counts, gyro_counts, accel, gyro,
+                      accel_var, gyro_var, sat)

@@ -1,0 +1,321 @@
+"""``can_bridge``: one board's CAN frames → ``imu/data_raw`` (sensor_msgs/Imu) + /diagnostics.
+
+Run one per segment, in namespace ``/<segment>``::
+
+    ros2 run imu_driver can_bridge --ros-args -r __ns:=/thigh_r -p board_id:=2 \
+        -p interface:=socketcan -p channel:=can0
+
+A receive thread (never the executor) reads the bus with an acceptance filter for
+this board's ids plus SYNC, so several bridges share one bus; it assembles samples
+(:class:`imu_driver.bridge_core.BoardStream`), stamps them from the sample counter
+(drift-corrected, not the receive time) and publishes. A bus that fails is closed,
+reported and reopened with exponential back-off.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+import can
+from rclpy.node import Node
+from sensor_msgs.msg import Imu
+
+from imu_driver import canbus, contract
+from imu_driver.bridge_core import COUNTER_NAMES, BoardStream
+from imu_driver.firmware import marcha_codec as codec
+from imu_driver.ros_common import (IMU_QOS, DiagnosticsPublisher, ParameterError, declare,
+                                   ns_to_stamp, refuse_read_only_changes, run_node)
+from imu_driver.sensor_calibration import CalibrationFileError, load_sensor_calibration
+
+# Counters whose increase within one diagnostics period makes the status WARN.
+_WARN_COUNTERS = ("dropped_samples", "duplicates", "out_of_order", "malformed_frames", "unknown_ids",
+                  "orphan_accel", "orphan_gyro", "saturated_samples")
+# Plausible host-epoch frame timestamps are within this of time.time().
+_TIMESTAMP_PLAUSIBLE_S = 1.0
+
+
+class CanBridgeNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("can_bridge", **kwargs)
+        ns_segment = contract.segment_from_namespace(self.get_namespace())
+        self.board_id = declare(self, "board_id", 1, "Board id on the CAN bus (board_config.BOARD_ID).",
+                                read_only=True, min_value=codec.BOARD_ID_MIN, max_value=codec.BOARD_ID_MAX)
+        segment = declare(self, "segment", "", "Segment this board is strapped to; empty = the namespace.",
+                          read_only=True)
+        self.segment = segment or ns_segment
+        if self.segment not in contract.SEGMENTS:
+            raise ParameterError(f"parameter 'segment' = {self.segment!r} (from "
+                                 f"{'the parameter' if segment else 'the namespace'}) is not one of "
+                                 f"{', '.join(contract.SEGMENTS)}")
+        self.interface = declare(self, "interface", "virtual", "python-can interface.", read_only=True,
+                                 choices=canbus.VALID_INTERFACES)
+        self.channel = declare(self, "channel", "marcha", "python-can channel (can0, a virtual channel name, ...).",
+                               read_only=True)
+        if not self.channel:
+            raise ParameterError("parameter 'channel' is empty")
+        self.bitrate = declare(self, "bitrate", codec.BITRATE, "Bus bitrate, bit/s (ignored by socketcan).",
+                               read_only=True, min_value=10000, max_value=1000000)
+        self.expected_rate_hz = declare(self, "expected_rate_hz", 100.0,
+                                        "Sample rate the rig should stream at, Hz (diagnostics reference; the "
+                                        "board's CONFIG frame sets the scaling).", min_value=1.0, max_value=1000.0)
+        cal_file = declare(self, "sensor_calibration_file", "",
+                           "Per-board sensor calibration YAML (schema in docs/protocol.md); empty = nominal "
+                           "datasheet scale and larger covariance.", read_only=True)
+        self.timestamp_source = declare(
+            self, "timestamp_source", "auto",
+            "Receive time fed to the sample clock: 'auto' = the interface's frame timestamp when it is "
+            "host epoch time (socketcan, virtual), else the time the frame was read; 'receive' = always "
+            "the time the frame was read.", read_only=True, choices=["auto", "receive"])
+        compensate = declare(self, "compensate_filter_delay", True,
+                             "Stamp = SYNC time minus the MPU-6050 DLPF delay of the board's DLPF setting "
+                             "(datasheet; 4.85 ms at 100 Hz), i.e. the time the motion happened.", read_only=True)
+        self.rate_warn_fraction = declare(self, "rate_warn_fraction", 0.95,
+                                          "WARN when the measured rate is below this fraction of expected_rate_hz.",
+                                          min_value=0.0, max_value=1.0)
+        self.rate_error_fraction = declare(self, "rate_error_fraction", 0.5,
+                                           "ERROR when the measured rate is below this fraction.",
+                                           min_value=0.0, max_value=1.0)
+        self.drop_error_fraction = declare(self, "drop_error_fraction", 0.05,
+                                           "ERROR when more than this fraction of samples was dropped in a period.",
+                                           min_value=0.0, max_value=1.0)
+        self.heartbeat_timeout_s = declare(self, "heartbeat_timeout_s", 3.0,
+                                           "ERROR when no STATUS frame arrived for this long, s.",
+                                           min_value=0.5, max_value=60.0)
+        self.diagnostics_period_s = declare(self, "diagnostics_period_s", 1.0, "Diagnostics period, s.",
+                                            read_only=True, min_value=0.1, max_value=10.0)
+        self.reopen_min_s = declare(self, "reopen_backoff_min_s", 0.2, "First bus reopen delay, s.",
+                                    read_only=True, min_value=0.01, max_value=10.0)
+        self.reopen_max_s = declare(self, "reopen_backoff_max_s", 5.0, "Longest bus reopen delay, s.",
+                                    read_only=True, min_value=0.1, max_value=60.0)
+        refuse_read_only_changes(self, ("board_id", "segment", "interface", "channel", "bitrate",
+                                        "sensor_calibration_file", "timestamp_source", "compensate_filter_delay", "diagnostics_period_s",
+                                        "reopen_backoff_min_s", "reopen_backoff_max_s"))
+
+        calibration = None
+        if cal_file:
+            try:
+                calibration = load_sensor_calibration(cal_file)
+            except CalibrationFileError as exc:
+                raise ParameterError(f"parameter 'sensor_calibration_file': {exc}") from None
+            if calibration.board_id != self.board_id:
+                raise ParameterError(f"parameter 'sensor_calibration_file': {cal_file} is for board "
+                                     f"{calibration.board_id}, this bridge serves board {self.board_id}")
+        self.stream = BoardStream(self.board_id, self.expected_rate_hz, calibration,
+                                  compensate_filter_delay=compensate)
+        self.frame_id = contract.imu_frame(self.segment)
+        self._lock = threading.Lock()
+        self._bus_state = "opening"
+        self._bus_error = ""
+        self.bus_errors = 0
+        self.bus_reopens = 0
+        self.error_frames = 0
+        self._prev_error_frames = 0
+        self._use_frame_ts = self.timestamp_source == "auto"
+        self._prev_counters = dict(self.stream.counters)
+        self._prev_diag_time = time.monotonic()
+        self._warn_times: dict = {}
+
+        self.pub = self.create_publisher(Imu, contract.TOPIC_IMU_RAW, IMU_QOS)
+        self.diagnostics = DiagnosticsPublisher(self, hardware_id=f"marcha board {self.board_id}",
+                                                period_s=self.diagnostics_period_s)
+        self.diagnostics.add_task(f"{self.segment} imu", self._diagnose)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._receive_loop, name=f"can_bridge_{self.segment}", daemon=True)
+        self._thread.start()
+        self.get_logger().info(
+            f"board {self.board_id} -> {self.get_namespace().rstrip('/')}/{contract.TOPIC_IMU_RAW} "
+            f"(frame {self.frame_id}) on {self.interface}:{self.channel} @ {self.bitrate} bit/s; expected "
+            f"{self.expected_rate_hz:g} Hz; DLPF delay compensation {'on' if compensate else 'off'}; calibration: "
+            f"{calibration.source if calibration else 'none (nominal scale, datasheet tolerances in covariance)'}")
+
+    # --- receive thread ----------------------------------------------------------------
+    def _filters(self):
+        return [{"can_id": self.board_id, "can_mask": 0x00F, "extended": False},
+                {"can_id": codec.ID_SYNC, "can_mask": 0x7FF, "extended": False}]
+
+    def _receive_loop(self):
+        backoff = self.reopen_min_s
+        bus = None
+        while not self._stop.is_set():
+            if bus is None:
+                try:
+                    bus = canbus.open_bus(self.interface, self.channel, self.bitrate, self._filters())
+                    with self._lock:
+                        if self._bus_state != "opening":
+                            self.bus_reopens += 1
+                        self._bus_state, self._bus_error = "up", ""
+                    self.get_logger().info(f"bus {self.interface}:{self.channel} open")
+                    backoff = self.reopen_min_s
+                except (can.CanError, OSError, ValueError) as exc:
+                    self._bus_down(f"cannot open: {exc}")
+                    self._stop.wait(backoff)
+                    backoff = min(backoff * 2, self.reopen_max_s)
+                    continue
+            try:
+                msg = bus.recv(timeout=0.1)
+            except (can.CanError, OSError, ValueError) as exc:
+                self._bus_down(f"receive failed: {exc}")
+                try:
+                    bus.shutdown()
+                except Exception:  # noqa: BLE001 - the bus is gone either way
+                    pass
+                bus = None
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2, self.reopen_max_s)
+                continue
+            if msg is None:
+                continue
+            try:
+                self._on_frame(msg)
+            except Exception as exc:  # noqa: BLE001 - a bug must not kill the receive thread
+                self._warn_throttled("internal", f"frame handling failed: {type(exc).__name__}: {exc}")
+        if bus is not None:
+            bus.shutdown()
+
+    def _bus_down(self, reason):
+        with self._lock:
+            self.bus_errors += 1
+            first = self._bus_state != "down"
+            self._bus_state, self._bus_error = "down", reason
+        if first:
+            self.get_logger().error(f"bus {self.interface}:{self.channel} down ({reason}); reopening with back-off")
+
+    def _rx_time(self, msg):
+        now = time.time()
+        if self._use_frame_ts:
+            ts = msg.timestamp
+            if ts and abs(ts - now) < _TIMESTAMP_PLAUSIBLE_S:
+                return ts
+            self._use_frame_ts = False
+            self.timestamp_source = "receive"
+            self.get_logger().warning(f"frame timestamps ({ts:.3f}) are not host epoch time; using receive time")
+        return now
+
+    def _on_frame(self, msg):
+        if msg.is_error_frame:
+            # The controller reports bus errors (e.g. socketcan error frames): a bus problem,
+            # not a bad frame of this board.
+            with self._lock:
+                self.error_frames += 1
+            self._warn_throttled("error_frame", f"CAN error frame on {self.interface}:{self.channel}: {msg}")
+            return
+        if msg.is_remote_frame or msg.is_extended_id:
+            with self._lock:
+                self.stream.counters["malformed_frames"] += 1
+            return
+        with self._lock:
+            sample = self.stream.handle(msg.arbitration_id, msg.data, self._rx_time(msg))
+            events, self.stream.events = self.stream.events, []
+        for kind, text in events:
+            self._warn_throttled(kind, text)
+        if sample is None:
+            return
+        m = Imu()
+        ns_to_stamp(int(round(sample.stamp_s * 1e9)), m.header.stamp)
+        m.header.frame_id = self.frame_id
+        m.orientation_covariance[0] = -1.0
+        a, g = sample.accel, sample.gyro
+        m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z = float(a[0]), float(a[1]), float(a[2])
+        m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z = float(g[0]), float(g[1]), float(g[2])
+        va, vg = sample.accel_var, sample.gyro_var
+        m.linear_acceleration_covariance[0], m.linear_acceleration_covariance[4], m.linear_acceleration_covariance[8] = (
+            float(va[0]), float(va[1]), float(va[2]))
+        m.angular_velocity_covariance[0], m.angular_velocity_covariance[4], m.angular_velocity_covariance[8] = (
+            float(vg[0]), float(vg[1]), float(vg[2]))
+        try:
+            self.pub.publish(m)
+        except Exception as exc:  # noqa: BLE001 - context shutting down while the thread runs
+            if not self._stop.is_set():
+                self._warn_throttled("publish", f"publish failed: {exc}")
+
+    def _warn_throttled(self, kind, text, period_s=5.0):
+        now = time.monotonic()
+        if now - self._warn_times.get(kind, -1e9) >= period_s:
+            self._warn_times[kind] = now
+            self.get_logger().warning(text)
+
+    # --- diagnostics ------------------------------------------------------------------------
+    def _diagnose(self):
+        D = DiagnosticsPublisher
+        now_m, now_w = time.monotonic(), time.time()
+        with self._lock:
+            c = dict(self.stream.counters)
+            st = self.stream
+            bus_state, bus_error = self._bus_state, self._bus_error
+            values = {
+                "board_id": self.board_id, "segment": self.segment, "bus": f"{self.interface}:{self.channel}",
+                "bus_state": bus_state, "bus_errors": self.bus_errors, "bus_reopens": self.bus_reopens,
+                "error_frames": self.error_frames,
+                "firmware_version": st.firmware_version or "unknown",
+                "accel_range_g": st.accel_range_g or "unknown", "gyro_range_dps": st.gyro_range_dps or "unknown",
+                "board_rate_hz": st.rate_hz or "unknown", "config_source": st.config_source or "none",
+                "calibration": st.calibration.source if st.calibration_applied else "nominal",
+                "board_i2c_errors": st.board_i2c_errors, "board_can_errors": st.board_can_errors,
+                "board_status_flags": hex(st.status_flags), "timestamp_source": "frame" if self._use_frame_ts else "receive",
+                "clock_period_s": f"{st.clock.period_s:.9f}", "clock_steps": st.clock.steps,
+                "filter_delay_compensation_ms": f"{st.filter_delay_s * 1e3:.2f}",
+            }
+            hb = st.last_heartbeat_s
+            new_error_frames = self.error_frames - self._prev_error_frames
+            self._prev_error_frames = self.error_frames
+        dt = max(now_m - self._prev_diag_time, 1e-6)
+        delta = {k: c[k] - self._prev_counters.get(k, 0) for k in COUNTER_NAMES}
+        self._prev_counters, self._prev_diag_time = c, now_m
+        rate = delta["samples"] / dt
+        values["rate_hz"] = f"{rate:.1f}"
+        values["expected_rate_hz"] = f"{self.expected_rate_hz:g}"
+        values["last_heartbeat_age_s"] = f"{now_w - hb:.2f}" if hb else "never"
+        for k in COUNTER_NAMES:
+            values[k] = c[k]
+        problems_err, problems_warn = [], []
+        if bus_state != "up":
+            problems_err.append(f"bus {bus_state}: {bus_error}")
+        if hb is None or now_w - hb > self.heartbeat_timeout_s:
+            problems_err.append("no heartbeat" if hb is None else f"no heartbeat for {now_w - hb:.1f} s")
+        if rate < self.rate_error_fraction * self.expected_rate_hz:
+            problems_err.append(f"rate {rate:.1f} Hz of {self.expected_rate_hz:g}")
+        elif rate < self.rate_warn_fraction * self.expected_rate_hz:
+            problems_warn.append(f"rate {rate:.1f} Hz of {self.expected_rate_hz:g}")
+        total = delta["samples"] + delta["dropped_samples"]
+        if total and delta["dropped_samples"] / total > self.drop_error_fraction:
+            problems_err.append(f"{delta['dropped_samples']} of {total} samples dropped")
+        for k in _WARN_COUNTERS:
+            if delta[k] and not (k == "dropped_samples" and problems_err and "dropped" in problems_err[-1]):
+                problems_warn.append(f"{delta[k]} {k.replace('_', ' ')}")
+        if hb is not None and now_w - hb <= self.heartbeat_timeout_s:
+            flags = values["board_status_flags"]
+            flags = int(flags, 16)
+            if not flags & codec.ST_IMU_OK:
+                problems_err.append(f"board {self.board_id} reports its MPU-6050 is not answering (I2C)")
+            if not flags & codec.ST_SYNC_SEEN:
+                problems_warn.append(f"board {self.board_id} hears no SYNC (main board down or bus split)")
+            if flags & codec.ST_OVERRUN:
+                problems_warn.append("board missed a sample deadline")
+            if flags & codec.ST_SD_ERROR:
+                problems_warn.append("board SD card write failed")
+        if new_error_frames:
+            problems_warn.append(f"{new_error_frames} CAN error frames")
+        if delta["waiting_for_config"]:
+            problems_warn.append("waiting for the board's CONFIG/STATUS frame")
+        if st.calibration is not None and not st.calibration_applied:
+            problems_warn.append("calibration file not applicable to the board's ranges")
+        if problems_err:
+            return D.ERROR, "; ".join(problems_err + problems_warn), values
+        if problems_warn:
+            return D.WARN, "; ".join(problems_warn), values
+        return D.OK, f"streaming {rate:.1f} Hz", values
+
+    def destroy_node(self):
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        return super().destroy_node()
+
+
+def main(args=None):
+    sys.exit(run_node(CanBridgeNode, args))
+
+
+if __name__ == "__main__":
+    main()

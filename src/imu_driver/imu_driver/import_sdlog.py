@@ -1,0 +1,276 @@
+"""``import_sdlog``: the thesis's per-board SD-card logs (data.txt) → a rosbag2 MCAP bag.
+
+    ros2 run imu_driver import_sdlog --out bags/thesis_s1 \
+        --board pelvis=pelvis/data.txt --board thigh_r=thigh/data.txt \
+        --board shank_r=shank/data.txt --board foot_r=foot/data.txt --rate 100 --align auto
+
+Input format (the 2019 firmware): first line empty, then one sample a line,
+tab-separated ``AX AY AZ GX GY GZ``, accelerations in m/s² scaled with g = 9.8,
+angular rates in deg/s, no timestamps. Output: ``/<segment>/imu/data_raw``
+(sensor_msgs/Imu, m/s² with g = 9.80665, rad/s, ``orientation_covariance[0] = -1``,
+frame ``<segment>_imu``), message definitions embedded (rosbags MCAP writer).
+
+Time: the boards were not synchronised and paced with ``pyb.delay``, so each board
+gets its own rate (``--rate`` for all, or ``--duration SEG=SECONDS`` measured with a
+stopwatch/video → rate = samples / duration) and its own offset: given
+(``--offset SEG=SECONDS``) or estimated (``--align auto``) by cross-correlating the
+gyro-norm of each board against the reference board over a shared motion event
+(e.g. the subject stamping or jumping at the start; ``--align-window`` seconds).
+Malformed lines are reported with file and line number, counted, and leave a gap
+(their time slot is kept); ``--strict`` refuses the import instead.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from imu_driver import contract
+
+SD_GRAVITY = 9.8          # the firmware's scale for g
+G = 9.80665
+# Physical limits of an MPU-6050 at its largest ranges: beyond them a value is garbage.
+ACCEL_LIMIT_MPS2 = 16 * SD_GRAVITY * 1.01
+GYRO_LIMIT_DPS = 2000 * 1.01
+
+
+class SdLogError(ValueError):
+    """An SD log that cannot be imported (unreadable, empty, or --strict with bad lines)."""
+
+
+@dataclass
+class SdLog:
+    """One board's log. ``accel`` (N, 3) m/s² (g = 9.80665), ``gyro`` (N, 3) rad/s,
+    sensor frame; rows of malformed lines are NaN and ``valid`` False."""
+    path: str
+    accel: np.ndarray
+    gyro: np.ndarray
+    valid: np.ndarray
+    problems: list = field(default_factory=list)      # (line number, reason)
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.valid)
+
+
+def read_sdlog(path) -> SdLog:
+    """Parse a data.txt; never skips a line silently (see module docstring)."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            lines = f.read().split("\n")
+    except OSError as exc:
+        raise SdLogError(f"cannot read {path}: {exc.strerror}") from None
+    problems = []
+    if lines and lines[0].strip():
+        problems.append((1, "first line is not empty (thesis format starts with an empty line); read as data"))
+        body = list(enumerate(lines, start=1))
+    else:
+        body = list(enumerate(lines[1:], start=2))
+    if body and body[-1][1].strip() == "":
+        body = body[:-1]            # a trailing newline ends the file; it is not a sample
+    n = len(body)
+    data = np.full((n, 6), np.nan)
+    valid = np.zeros(n, dtype=bool)
+    for i, (line_no, text) in enumerate(body):
+        fields = text.strip().replace(",", ".").split()
+        if len(fields) != 6:
+            problems.append((line_no, f"{len(fields)} fields, expected 6"))
+            continue
+        try:
+            vals = [float(v) for v in fields]
+        except ValueError:
+            problems.append((line_no, f"not a number: {text.strip()[:60]!r}"))
+            continue
+        if not all(math.isfinite(v) for v in vals):
+            problems.append((line_no, "non-finite value"))
+            continue
+        if max(abs(v) for v in vals[:3]) > ACCEL_LIMIT_MPS2 or max(abs(v) for v in vals[3:]) > GYRO_LIMIT_DPS:
+            problems.append((line_no, "value beyond the sensor's largest full scale"))
+            continue
+        data[i] = vals
+        valid[i] = True
+    if not valid.any():
+        raise SdLogError(f"{path}: no valid sample in {n} lines")
+    accel = data[:, :3] * (G / SD_GRAVITY)
+    gyro = np.radians(data[:, 3:])
+    return SdLog(str(path), accel, gyro, valid, problems)
+
+
+def motion_signal(log: SdLog, rate_hz: float, out_rate_hz: float, duration_s: float) -> np.ndarray:
+    """Gyro norm (rad/s, mounting-independent) resampled on a common ``out_rate_hz`` grid,
+    mean removed, invalid samples as 0. Shape (round(duration_s·out_rate_hz),)."""
+    t = np.arange(log.n_samples) / rate_hz
+    g = np.linalg.norm(np.nan_to_num(log.gyro), axis=1)
+    g[~log.valid] = np.nan
+    grid = np.arange(int(round(duration_s * out_rate_hz))) / out_rate_hz
+    ok = log.valid
+    x = np.interp(grid, t[ok], g[ok], left=np.nan, right=np.nan)
+    x = x - np.nanmean(x)
+    return np.nan_to_num(x)
+
+
+def estimate_offset(reference: np.ndarray, other: np.ndarray, rate_hz: float, max_lag_s: float) -> tuple:
+    """Lag (s) such that ``other(t + lag)`` matches ``reference(t)``, by normalised
+    cross-correlation within ±``max_lag_s`` (parabolic sub-sample peak). Returns
+    (lag_s, peak correlation in [-1, 1])."""
+    n = min(len(reference), len(other))
+    a, b = reference[:n], other[:n]
+    max_lag = int(round(max_lag_s * rate_hz))
+    best, best_lag, corr = -np.inf, 0, {}
+    for lag in range(-max_lag, max_lag + 1):
+        if lag >= 0:
+            x, y = a[:n - lag], b[lag:]
+        else:
+            x, y = a[-lag:], b[:n + lag]
+        den = np.linalg.norm(x) * np.linalg.norm(y)
+        c = float(np.dot(x, y) / den) if den > 0 else 0.0
+        corr[lag] = c
+        if c > best:
+            best, best_lag = c, lag
+    frac = 0.0
+    if -max_lag < best_lag < max_lag:
+        c0, cm, cp = corr[best_lag], corr[best_lag - 1], corr[best_lag + 1]
+        den = cm - 2 * c0 + cp
+        frac = 0.5 * (cm - cp) / den if den < 0 else 0.0
+    return (best_lag + frac) / rate_hz, best
+
+
+def _imu_cdr(typestore, stamp_ns, frame_id, accel, gyro, accel_var, gyro_var):
+    Imu = typestore.types["sensor_msgs/msg/Imu"]
+    Header = typestore.types["std_msgs/msg/Header"]
+    Time = typestore.types["builtin_interfaces/msg/Time"]
+    Quaternion = typestore.types["geometry_msgs/msg/Quaternion"]
+    Vector3 = typestore.types["geometry_msgs/msg/Vector3"]
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    ocov = np.zeros(9)
+    ocov[0] = -1.0
+    msg = Imu(header=Header(stamp=Time(sec=sec, nanosec=nsec), frame_id=frame_id),
+              orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=ocov,
+              angular_velocity=Vector3(x=float(gyro[0]), y=float(gyro[1]), z=float(gyro[2])),
+              angular_velocity_covariance=np.diag([gyro_var] * 3).ravel(),
+              linear_acceleration=Vector3(x=float(accel[0]), y=float(accel[1]), z=float(accel[2])),
+              linear_acceleration_covariance=np.diag([accel_var] * 3).ravel())
+    return typestore.serialize_cdr(msg, "sensor_msgs/msg/Imu")
+
+
+def write_bag(out_dir, logs: dict, rates: dict, offsets: dict, start_time_s: float) -> dict:
+    """Write ``/<seg>/imu/data_raw`` for every log; sample i of ``seg`` is stamped
+    ``start_time_s + i / rates[seg] - offsets[seg]``. Returns seg -> messages written."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from imu_driver.bridge_core import noise_variances
+    from imu_driver.firmware import mpu6050
+
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    counts = {}
+    # The logs carry no range; the thesis firmware ran ±2 g/±250 °/s, uncalibrated here.
+    var_a, var_g = noise_variances(2, 250, mpu6050.dlpf_for_rate(100), calibrated=False)
+    with Writer(out_dir, version=8, storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = {seg: writer.add_connection(f"/{seg}/{contract.TOPIC_IMU_RAW}", "sensor_msgs/msg/Imu",
+                                            typestore=typestore) for seg in logs}
+        events = []
+        for seg, log in logs.items():
+            t = start_time_s + np.arange(log.n_samples) / rates[seg] - offsets.get(seg, 0.0)
+            events.extend((int(round(ti * 1e9)), seg, i) for i, ti in enumerate(t) if log.valid[i])
+        events.sort()
+        for stamp_ns, seg, i in events:
+            if stamp_ns < 0:
+                continue
+            log = logs[seg]
+            writer.write(conns[seg], stamp_ns, _imu_cdr(typestore, stamp_ns, contract.imu_frame(seg),
+                                                        log.accel[i], log.gyro[i], var_a, var_g))
+            counts[seg] = counts.get(seg, 0) + 1
+    return counts
+
+
+def _pairs(items, what, conv=str):
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise SdLogError(f"--{what} expects SEGMENT=VALUE, got {item!r}")
+        seg, val = item.split("=", 1)
+        try:
+            contract.check_segment(seg)
+            out[seg] = conv(val)
+        except ValueError as exc:
+            raise SdLogError(f"--{what} {item!r}: {exc}") from None
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="import_sdlog", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, help="output bag directory (must not exist)")
+    ap.add_argument("--board", action="append", required=True, metavar="SEG=PATH", help="a board's data.txt")
+    ap.add_argument("--rate", type=float, default=100.0, help="sample rate of every board, Hz (default 100)")
+    ap.add_argument("--duration", action="append", metavar="SEG=SECONDS",
+                    help="measured recording length of a board: its rate = samples / duration")
+    ap.add_argument("--offset", action="append", metavar="SEG=SECONDS", help="given time offset of a board")
+    ap.add_argument("--align", choices=("auto", "none"), default="none",
+                    help="auto: estimate offsets by cross-correlating gyro norms against --reference")
+    ap.add_argument("--reference", default="", help="reference board for --align auto (default: first --board)")
+    ap.add_argument("--align-window", type=float, default=20.0, help="seconds from the start used for alignment")
+    ap.add_argument("--max-lag", type=float, default=5.0, help="largest offset searched, s")
+    ap.add_argument("--start-time", type=float, default=None,
+                    help="epoch seconds of the reference's first sample (default: the file's mtime minus its length)")
+    ap.add_argument("--strict", action="store_true", help="refuse the import when any line is malformed")
+    o = ap.parse_args(argv)
+    try:
+        paths = _pairs(o.board, "board")
+        durations = _pairs(o.duration, "duration", float)
+        offsets = _pairs(o.offset, "offset", float)
+        for seg in list(durations) + list(offsets):
+            if seg not in paths:
+                raise SdLogError(f"{seg} has no --board")
+        if not math.isfinite(o.rate) or o.rate <= 0:
+            raise SdLogError(f"--rate must be > 0, got {o.rate}")
+        if os.path.exists(o.out):
+            raise SdLogError(f"--out {o.out} exists; choose a new directory")
+        logs = {seg: read_sdlog(p) for seg, p in paths.items()}
+        total_bad = 0
+        for seg, log in logs.items():
+            bad = [p for p in log.problems if not p[1].startswith("first line")]
+            total_bad += len(bad)
+            print(f"{seg}: {log.path}: {log.n_samples} lines, {int(log.valid.sum())} valid samples, "
+                  f"{len(bad)} malformed")
+            for line_no, reason in log.problems[:20]:
+                print(f"  {log.path}:{line_no}: {reason}", file=sys.stderr)
+            if len(log.problems) > 20:
+                print(f"  ... and {len(log.problems) - 20} more in {log.path}", file=sys.stderr)
+        if o.strict and total_bad:
+            raise SdLogError(f"{total_bad} malformed lines and --strict given; nothing written")
+        rates = {}
+        for seg, log in logs.items():
+            rates[seg] = log.n_samples / durations[seg] if seg in durations else o.rate
+            print(f"{seg}: rate {rates[seg]:.3f} Hz ({'from --duration' if seg in durations else 'stated'})")
+        ref = o.reference or next(iter(paths))
+        if ref not in logs:
+            raise SdLogError(f"--reference {ref} has no --board")
+        if o.align == "auto":
+            grid = 100.0
+            sig = {seg: motion_signal(log, rates[seg], grid, o.align_window) for seg, log in logs.items()}
+            for seg in logs:
+                if seg == ref or seg in offsets:
+                    continue
+                lag, peak = estimate_offset(sig[ref], sig[seg], grid, o.max_lag)
+                offsets[seg] = lag
+                flag = "" if peak > 0.5 else "  (weak: check that the boards share a motion event)"
+                print(f"{seg}: offset {lag * 1e3:+.1f} ms vs {ref} (correlation {peak:.2f}){flag}")
+        start = o.start_time
+        if start is None:
+            start = os.path.getmtime(paths[ref]) - logs[ref].n_samples / rates[ref]
+            print(f"start time {start:.3f} (from {paths[ref]}'s modification time; use --start-time to state it)")
+        counts = write_bag(o.out, logs, rates, offsets, start)
+        print(f"wrote {o.out}: " + ", ".join(f"/{s}/{contract.TOPIC_IMU_RAW} {n}" for s, n in counts.items()))
+        return 0
+    except SdLogError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

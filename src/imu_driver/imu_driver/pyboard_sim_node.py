@@ -1,0 +1,107 @@
+"""``pyboard_sim``: the simulated rig as a node (wraps :class:`SimulatedRig`).
+
+Emulates every board on a python-can bus, driven by the simulated subject doing the
+calibration protocol and walking. The virtual interface connects buses inside one
+process only, so compose it with the bridges (same ``channel``) in one executor,
+as ``validation.demo`` does. Publishes ``rig/status`` (std_msgs/String) at 1 Hz.
+"""
+from __future__ import annotations
+
+import sys
+from types import SimpleNamespace
+
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from imu_driver import canbus, contract
+from imu_driver.firmware import marcha_codec as codec
+from imu_driver.ros_common import ParameterError, declare, refuse_read_only_changes, run_node
+from imu_driver.simulated_rig import SimulatedRig, session_source
+
+
+class PyboardSimNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("pyboard_sim", **kwargs)
+        ro = dict(read_only=True)
+        self.interface = declare(self, "interface", "virtual", "python-can interface.", choices=canbus.VALID_INTERFACES, **ro)
+        self.channel = declare(self, "channel", "marcha", "python-can channel.", **ro)
+        segments = list(declare(self, "segments", list(contract.RIGHT_LEG_SEGMENTS),
+                                "Segments worn; the first one's board is the SYNC master.", **ro))
+        board_ids = list(declare(self, "board_ids", [1, 2, 3, 4], "Board id per segment, same order.", **ro))
+        rate_hz = declare(self, "rate_hz", 100.0, "Sampling rate, Hz.", min_value=10.0, max_value=1000.0, **ro)
+        seed = declare(self, "subject_seed", 1, "Seed of the simulated subject and its sensors.", min_value=0, **ro)
+        walk_s = declare(self, "walk_s", 30.0, "Walking time after the calibration protocol, s.",
+                         min_value=0.0, max_value=3600.0, **ro)
+        self.gt_csv = declare(self, "ground_truth_csv", "", "Write the true joint angles here (empty: no file).", **ro)
+        rtf = declare(self, "real_time_factor", 1.0, "Simulated seconds per wall-clock second.",
+                      min_value=0.05, max_value=20.0, **ro)
+        accel_range = declare(self, "accel_range_g", 8, "Accelerometer full scale, g.", choices=list(codec.ACCEL_RANGES_G), **ro)
+        gyro_range = declare(self, "gyro_range_dps", 1000, "Gyro full scale, deg/s.", choices=list(codec.GYRO_RANGES_DPS), **ro)
+        jitter_ms = declare(self, "jitter_ms", 0.0, "Host-side receive jitter added per sample burst, ms.",
+                            min_value=0.0, max_value=50.0, **ro)
+        frame_loss = declare(self, "frame_loss", 0.0, "Probability a data frame is lost.", min_value=0.0, max_value=1.0, **ro)
+        dup = declare(self, "duplicate_prob", 0.0, "Probability a data frame is sent twice.", min_value=0.0, max_value=1.0, **ro)
+        corrupt = declare(self, "corrupt_prob", 0.0, "Probability a corrupt frame follows a data frame.",
+                          min_value=0.0, max_value=1.0, **ro)
+        loop = declare(self, "loop", False, "Start the session again when it ends.", **ro)
+        clock_ppm = declare(self, "clock_ppm", 0.0, "Main board crystal error, ppm (its SYNC timer runs slow by this).",
+                            min_value=-1000.0, max_value=1000.0, **ro)
+        refuse_read_only_changes(self, ("interface", "channel", "segments", "board_ids", "rate_hz", "subject_seed",
+                                        "walk_s", "ground_truth_csv", "real_time_factor", "accel_range_g",
+                                        "gyro_range_dps", "jitter_ms", "frame_loss", "duplicate_prob",
+                                        "corrupt_prob", "loop", "clock_ppm"))
+        for s in segments:
+            if s not in contract.SEGMENTS:
+                raise ParameterError(f"parameter 'segments': {s!r} is not one of {', '.join(contract.SEGMENTS)}")
+        if len(board_ids) != len(segments):
+            raise ParameterError(f"parameter 'board_ids' has {len(board_ids)} ids for {len(segments)} segments")
+        if len(set(board_ids)) != len(board_ids) or not all(codec.BOARD_ID_MIN <= b <= codec.BOARD_ID_MAX for b in board_ids):
+            raise ParameterError(f"parameter 'board_ids' = {board_ids}: ids must be distinct, in 1..15")
+        try:
+            source = session_source(segments, rate_hz, walk_s, seed, accel_range, gyro_range)
+        except ImportError as exc:
+            raise ParameterError(f"the simulated subject (imu_driver.simulation) is unavailable: {exc}") from None
+        self.rig = SimulatedRig(source, dict(zip(segments, board_ids)), self.interface, self.channel,
+                                accel_range, gyro_range, rtf, jitter_ms / 1000.0, frame_loss, dup, corrupt,
+                                seed=seed, loop=loop, clock_ppm=clock_ppm)
+        self.status_pub = self.create_publisher(String, "rig/status", 10)
+        self._last_phase = None
+        self.rig.start()
+        if self.gt_csv:
+            self._write_ground_truth(source, rtf)
+        self.create_timer(1.0, self._report)
+        self.get_logger().info(
+            f"simulated rig: {', '.join(f'{s}=board {b}' for s, b in zip(segments, board_ids))} on "
+            f"{self.interface}:{self.channel}, {rate_hz:g} Hz, ±{accel_range} g, ±{gyro_range} °/s, "
+            f"{source.n_samples / rate_hz:.1f} s session (seed {seed}), real-time factor {rtf:g}"
+            + (f", faults: loss {frame_loss}, dup {dup}, corrupt {corrupt}, jitter {jitter_ms} ms"
+               if frame_loss or dup or corrupt or jitter_ms else ""))
+
+    def _write_ground_truth(self, source, rtf):
+        from imu_driver.simulation import write_ground_truth_csv
+        # Bridges stamp in wall-clock time: session time t happens at t0 + t·(1 + ppm)/rtf.
+        scale = self.rig.period_s * source.rate_hz
+        session = source.session if scale == 1.0 else SimpleNamespace(
+            t=source.session.t * scale, joint_angles=source.session.joint_angles)
+        write_ground_truth_csv(self.gt_csv, session, t0_s=self.rig.t0_s)
+        self.get_logger().info(f"ground truth written to {self.gt_csv} (t0 {self.rig.t0_s:.6f})")
+
+    def _report(self):
+        phase, done, total = self.rig.progress()
+        text = f"phase {phase} {done:.1f}/{total:.1f} s, frames {self.rig.frames_sent}, send errors {self.rig.send_errors}"
+        self.status_pub.publish(String(data=text))
+        if phase != self._last_phase:
+            self.get_logger().info(f"rig phase '{phase}' at {done:.1f} s")
+            self._last_phase = phase
+
+    def destroy_node(self):
+        self.rig.stop()
+        return super().destroy_node()
+
+
+def main(args=None):
+    sys.exit(run_node(PyboardSimNode, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,194 @@
+"""BoardStream and SampleClock: assembly, counters for every bad-input case, scaling, stamps."""
+import math
+
+import numpy as np
+import pytest
+
+from imu_driver.bridge_core import BoardStream, SampleClock, noise_variances, nominal_scales
+from imu_driver.firmware import marcha_codec as codec
+from imu_driver.sensor_calibration import SensorCalibration
+
+G = 9.80665
+B = 2
+
+
+def cfg(stream, a=8, g=1000, rate=100, t=0.0):
+    stream.handle(codec.config_id(B), codec.encode_config(a, g, rate, 3, 0), t)
+
+
+def sample(stream, k, accel=(0, 0, 4096), gyro=(0, 0, 0), t=None, sync=True):
+    t = k * 0.01 if t is None else t
+    out = []
+    if sync:
+        out.append(stream.handle(codec.ID_SYNC, codec.encode_sync(k), t))
+    out.append(stream.handle(codec.accel_id(B), codec.encode_sample(k, *accel), t + 1e-4))
+    out.append(stream.handle(codec.gyro_id(B), codec.encode_sample(k, *gyro), t + 2e-4))
+    return [s for s in out if s is not None]
+
+
+def test_filter_delay_compensation_follows_dlpf():
+    s, raw = BoardStream(B), BoardStream(B, compensate_filter_delay=False)
+    for st_ in (s, raw):
+        st_.handle(codec.config_id(B), codec.encode_config(8, 1000, 500, 1, 0), 0.0)   # DLPF_CFG 1
+    (a,), (b,) = sample(s, 0, t=5.0), sample(raw, 0, t=5.0)
+    assert b.stamp_s - a.stamp_s == pytest.approx((2.0 + 1.9) / 2 * 1e-3)
+
+
+def test_scaling_units_and_covariance():
+    s = BoardStream(B)
+    cfg(s)
+    (smp,) = sample(s, 0, accel=(4096, -2048, 4096), gyro=(328, 0, -33))
+    assert smp.accel == pytest.approx([G, -G / 2, G])                     # ±8 g: 4096 LSB/g
+    assert smp.gyro == pytest.approx([math.radians(10.0), 0, -math.radians(33 / 32.8)])
+    var_a, var_g = noise_variances(8, 1000, 3, calibrated=False)
+    assert smp.accel_var == pytest.approx([var_a] * 3) and smp.gyro_var == pytest.approx([var_g] * 3)
+    cal_a, cal_g = noise_variances(8, 1000, 3, calibrated=True)
+    # Datasheet: 400 µg/√Hz over ~69 Hz noise bandwidth -> ~0.033 m/s² std; 0.005 °/s/√Hz -> ~0.04 °/s.
+    assert math.sqrt(cal_a) == pytest.approx(0.0326, rel=0.05)
+    assert math.degrees(math.sqrt(cal_g)) == pytest.approx(0.0407, rel=0.05)
+    assert var_a > 10 * cal_a and var_g > 100 * cal_g                   # uncalibrated: tolerances added
+
+
+def test_no_samples_before_ranges_are_known():
+    s = BoardStream(B)
+    assert sample(s, 0) == [] and s.counters["waiting_for_config"] == 1
+    s.handle(codec.status_id(B), codec.encode_status(1, 0, 4, 500, 1, 100, 0, 0), 0.015)
+    (smp,) = sample(s, 1, accel=(8192, 0, 0))
+    assert s.accel_range_g == 4 and smp.accel[0] == pytest.approx(G)  # ±4 g from STATUS
+    cfg(s, a=16, g=2000)
+    (smp,) = sample(s, 2, accel=(2048, 0, 0), gyro=(164, 0, 0))
+    assert smp.accel[0] == pytest.approx(G) and smp.gyro[0] == pytest.approx(math.radians(10))
+
+
+def test_gaps_duplicates_out_of_order_orphans_and_malformed_are_counted():
+    s = BoardStream(B)
+    cfg(s)
+    assert len(sample(s, 0)) == 1
+    assert len(sample(s, 1)) == 1
+    assert sample(s, 1, sync=False) == []                   # duplicated pair
+    assert s.counters["duplicates"] == 2
+    assert len(sample(s, 4)) == 1                           # 2, 3 lost
+    assert s.counters["dropped_samples"] == 2
+    assert sample(s, 3, sync=False) == []                   # late: already given up
+    assert s.counters["out_of_order"] == 2
+    s.handle(codec.gyro_id(B), codec.encode_sample(5, 0, 0, 0), 0.05)   # gyro without its accel twin
+    assert s.counters["orphan_gyro"] == 1
+    s.handle(codec.accel_id(B), codec.encode_sample(6, 0, 0, 0), 0.06)  # accel whose gyro never comes
+    (smp,) = sample(s, 7)
+    assert s.counters["orphan_accel"] == 1 and smp.index == 7
+    s.handle(codec.accel_id(B), b"\x01\x02\x03", 0.08)                 # wrong DLC
+    s.handle(0x0C0 | B, b"\x00" * 8, 0.08)                              # unknown function
+    s.handle(codec.status_id(B), bytes(range(5)), 0.08)                 # garbage
+    s.handle(codec.accel_id(5), codec.encode_sample(8, 0, 0, 0), 0.08)  # another board's frame
+    assert s.counters["malformed_frames"] == 2 and s.counters["unknown_ids"] == 1
+    assert s.counters["other_board_frames"] == 1
+    assert s.counters["samples"] == 4
+    assert s.counters["dropped_samples"] == 2 + 2             # 5, 6 never published
+
+
+def test_saturated_axis_gets_full_scale_variance():
+    s = BoardStream(B)
+    cfg(s)
+    (smp,) = sample(s, 0, accel=(32767, 0, 0), gyro=(0, -32768, 0))
+    assert smp.saturated and s.counters["saturated_samples"] == 1
+    assert smp.accel_var[0] == pytest.approx((8 * G) ** 2) and smp.accel_var[1] < 1
+    assert smp.gyro_var[1] == pytest.approx(math.radians(1000) ** 2)
+
+
+def test_sequence_wraps_and_rig_restart():
+    s = BoardStream(B)
+    cfg(s)
+    start = 0xFFFF - 2
+    idx = [smp.index for k in range(start, start + 6) for smp in sample(s, k)]
+    assert idx == list(range(start, start + 6)) and s.counters["dropped_samples"] == 0
+    t = (start + 6) * 0.01
+    assert [smp.index for smp in sample(s, 0, t=t)] == [0]  # main board rebooted: counter back to 0
+    assert s.counters["rig_restarts"] == 1
+
+
+def test_sync_counter_wrap_at_2_30_is_not_a_restart():
+    s = BoardStream(B)
+    cfg(s)
+    start = codec.SYNC_COUNTER_MASK - 2
+    idx = []
+    for j in range(6):
+        k = (start + j) & codec.SYNC_COUNTER_MASK
+        idx += [smp.index for smp in sample(s, k, t=10.0 + 0.01 * j)]
+    assert idx == list(range(start, start + 6))
+    assert s.counters["rig_restarts"] == 0 and s.counters["dropped_samples"] == 0
+
+
+def test_sensor_calibration_is_applied_when_ranges_match():
+    cal = SensorCalibration(B, 8, 1000, accel_offset_mps2=[0.1, 0, 0], accel_correction=np.diag([1.0, 1.0, 0.5]),
+                            gyro_bias_radps=[0.01, 0, 0], accel_residual_std_mps2=0.0, gyro_residual_std_radps=0.0)
+    s = BoardStream(B, calibration=cal)
+    cfg(s)
+    (smp,) = sample(s, 0, accel=(4096, 0, 4096), gyro=(0, 0, 0))
+    assert s.calibration_applied
+    assert smp.accel == pytest.approx([G - 0.1, 0, G / 2]) and smp.gyro == pytest.approx([-0.01, 0, 0])
+    assert smp.accel_var[0] == pytest.approx(noise_variances(8, 1000, 3, True)[0])
+    s2 = BoardStream(B, calibration=cal)
+    cfg(s2, a=16)
+    (smp,) = sample(s2, 0, accel=(2048, 0, 0))
+    assert not s2.calibration_applied and smp.accel[0] == pytest.approx(G)
+    assert any(kind == "calibration_mismatch" for kind, _ in s2.events)
+
+
+def test_clock_follows_lower_envelope_and_drift():
+    rng = np.random.default_rng(3)
+    period = 0.01 * (1 + 80e-6)          # board crystal 80 ppm slow
+    clock = SampleClock(0.01)
+    t_true = 1000.0 + period * np.arange(3000)
+    latency = 0.0002 + rng.exponential(0.001, 3000)
+    stamps = []
+    for k in range(3000):
+        clock.observe(k, t_true[k] + latency[k])
+        stamps.append(clock.stamp(k))
+    err = np.array(stamps) - t_true
+    intervals = np.diff(stamps)
+    assert np.std(intervals) < 1e-5                          # < 0.01 ms interval jitter
+    assert np.all(np.abs(err[1000:] - 0.0002) < 2e-4)         # on the envelope after 10 s
+    assert clock.period_s == pytest.approx(period, rel=2e-5)
+
+
+def test_clock_steps_on_large_jump():
+    clock = SampleClock(0.01)
+    for k in range(200):
+        clock.observe(k, 5.0 + 0.01 * k)
+        clock.stamp(k)
+    for k in range(200, 400):
+        clock.observe(k, 7.0 + 0.01 * k)   # host clock stepped by 2 s
+        s = clock.stamp(k)
+    assert clock.steps == 1 and s == pytest.approx(7.0 + 0.01 * 399, abs=1e-3)
+
+
+def test_nominal_scales_match_datasheet():
+    sa, sg = nominal_scales(2, 250)
+    assert sa * 16384 == pytest.approx(G) and math.degrees(sg) * 131 == pytest.approx(1.0)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+frame_st = st.one_of(
+    st.tuples(st.sampled_from(codec.board_ids_of(B)), st.binary(max_size=8)),
+    st.tuples(st.integers(0, 0x7FF), st.binary(max_size=8)),
+    st.tuples(st.sampled_from([codec.accel_id(B), codec.gyro_id(B)]),
+              st.builds(codec.encode_sample, st.integers(0, 40), st.integers(-32768, 32767),
+                        st.integers(-32768, 32767), st.integers(-32768, 32767))),
+    st.tuples(st.just(codec.ID_SYNC), st.builds(codec.encode_sync, st.integers(0, 2**30 - 1))))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(frame_st, max_size=60))
+def test_any_frame_sequence_is_absorbed(frames):
+    s = BoardStream(B)
+    cfg(s)
+    last = None
+    for i, (can_id, data) in enumerate(frames):
+        smp = s.handle(can_id, data, 100.0 + 0.001 * i)
+        if smp is not None:
+            assert last is None or smp.index > last
+            assert np.all(np.isfinite(smp.accel)) and np.all(np.isfinite(smp.gyro)) and math.isfinite(smp.stamp_s)
+            last = smp.index
+    c = s.counters
+    assert c["frames"] == len(frames) + 1

@@ -1,0 +1,228 @@
+"""CanBridgeNode over real DDS, fed by the SimulatedRig on python-can's virtual bus (4 boards)."""
+import math
+import os
+import subprocess
+import sys
+import time
+import uuid
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu
+
+from imu_driver.can_bridge_node import CanBridgeNode
+from imu_driver.contract import RIGHT_LEG_SEGMENTS
+from imu_driver.ros_common import DIAGNOSTICS_QOS, IMU_QOS, ParameterError, stamp_to_ns
+from imu_driver.sensor_calibration import SensorCalibration, save_sensor_calibration
+from imu_driver.simulated_rig import SimulatedRig, synthetic_source
+
+SEGS = RIGHT_LEG_SEGMENTS
+G = 9.80665
+
+
+@pytest.fixture
+def ros():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    executor = SingleThreadedExecutor(context=ctx)
+    nodes = []
+
+    def add(node):
+        nodes.append(node)
+        executor.add_node(node)
+        return node
+
+    yield ctx, executor, add
+    for n in nodes:
+        executor.remove_node(n)
+        n.destroy_node()
+    executor.shutdown()
+    rclpy.shutdown(context=ctx)
+
+
+def _spin_for(executor, seconds, until=None):
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.02)
+        if until is not None and until():
+            return True
+    return until() if until else True
+
+
+def _rig_and_bridges(ctx, add, channel, duration_s=4.0, compensate=(), **rig_kwargs):
+    src = synthetic_source(SEGS, 100.0, duration_s)
+    boards = {s: i + 1 for i, s in enumerate(SEGS)}
+    for seg, b in boards.items():
+        add(CanBridgeNode(namespace=f"/{seg}", context=ctx, parameter_overrides=[
+            Parameter("board_id", value=b), Parameter("interface", value="virtual"),
+            Parameter("channel", value=channel), Parameter("diagnostics_period_s", value=0.5),
+            # The synthetic source has no DLPF: stamp at the SYNC time, except where asked.
+            Parameter("compensate_filter_delay", value=seg in compensate)]))
+    listener = add(Node("listener", context=ctx))
+    got = {s: [] for s in SEGS}
+    for seg in SEGS:
+        listener.create_subscription(Imu, f"/{seg}/imu/data_raw", lambda m, s=seg: got[s].append(m), IMU_QOS)
+    diags = []
+    listener.create_subscription(DiagnosticArray, "/diagnostics", diags.append, DIAGNOSTICS_QOS)
+    rig = SimulatedRig(src, boards, channel=channel, start_delay_s=0.5, **rig_kwargs)
+    return rig, got, diags
+
+
+def _last_status(diags, seg):
+    for arr in reversed(diags):
+        for st in arr.status:
+            if st.name.endswith(f"{seg} imu") and f"/{seg}/" in "/" + st.name:
+                return st, {kv.key: kv.value for kv in st.values}
+    return None, {}
+
+
+def test_four_boards_rate_units_stamps(ros):
+    ctx, executor, add = ros
+    rig, got, diags = _rig_and_bridges(ctx, add, f"t-{uuid.uuid4().hex[:8]}", duration_s=3.0, jitter_s=0.002,
+                                       compensate=("foot_r",))
+    _spin_for(executor, 0.3)
+    rig.start()
+    try:
+        _spin_for(executor, 4.5, until=lambda: rig.finished.is_set() and all(len(got[s]) >= 300 for s in SEGS))
+        _spin_for(executor, 0.6)   # one more diagnostics period
+    finally:
+        rig.stop()
+    # foot_r compensates the DLPF delay of DLPF_CFG 3 (datasheet 4.9/4.8 ms): stamps 4.85 ms earlier.
+    foot = np.array([stamp_to_ns(x.header.stamp) for x in got["foot_r"]])
+    shank = np.array([stamp_to_ns(x.header.stamp) for x in got["shank_r"]])
+    assert len(foot) == len(shank) and np.max(np.abs(shank - foot - 4_850_000)) < 1_000_000
+    for seg in SEGS[:3]:
+        msgs = got[seg]
+        assert len(msgs) == 300, f"{seg}: {len(msgs)} samples of 300"
+        m = msgs[0]
+        assert m.header.frame_id == f"{seg}_imu" and m.orientation_covariance[0] == -1.0
+        acc = np.array([[x.linear_acceleration.x, x.linear_acceleration.y, x.linear_acceleration.z] for x in msgs])
+        assert np.allclose(acc, [0, 0, G], atol=1e-9)                     # +g up at rest, m/s²
+        assert m.linear_acceleration_covariance[0] > 0 and m.angular_velocity_covariance[8] > 0
+        stamps = np.array([stamp_to_ns(x.header.stamp) for x in msgs]) * 1e-9
+        intervals = np.diff(stamps)
+        # After the ~1 s acquisition (first envelope fit) the interval jitter is < 0.1 ms.
+        assert np.std(intervals[100:]) < 1e-4, f"{seg}: interval std {np.std(intervals[100:]) * 1e3:.3f} ms"
+        assert np.max(np.abs(intervals - 0.01)) < 1e-3
+        assert np.mean(intervals) == pytest.approx(0.01, rel=5e-3)   # start-up slew included
+        # The stamp is the sample time: the synthetic gyro x is sin(2π·t_sample), rad/s.
+        t = stamps - rig.t0_s
+        gx = np.array([x.angular_velocity.x for x in msgs])
+        err = np.abs(gx - np.sin(2 * np.pi * t))
+        assert np.max(err[150:]) < 0.02          # stamps within ~2 ms of the sample time after 1.5 s
+        assert np.max(err) < 0.15                # and within ~20 ms from the start
+        assert gx[50] == pytest.approx(math.sin(2 * math.pi * 0.5), abs=2e-3)  # counter 50 is t = 0.5 s
+    # Same SYNC sample, different boards: < 1 ms apart.
+    ref = np.array([stamp_to_ns(x.header.stamp) for x in got["pelvis"]])
+    for seg in SEGS[1:3]:
+        other = np.array([stamp_to_ns(x.header.stamp) for x in got[seg]])
+        assert np.max(np.abs(other - ref)) < 1_000_000
+    st, values = _last_status(diags, "thigh_r")
+    assert st is not None and values["dropped_samples"] == "0" and values["malformed_frames"] == "0"
+    assert values["firmware_version"] == "1.0" and values["accel_range_g"] == "8"
+
+
+def test_faults_are_counted_and_bus_loss_recovers(ros):
+    ctx, executor, add = ros
+    rig, got, diags = _rig_and_bridges(ctx, add, f"t-{uuid.uuid4().hex[:8]}", duration_s=5.0)
+    _spin_for(executor, 0.3)
+    rig.start()
+    try:
+        _spin_for(executor, 1.2)
+        for kind, n in (("skip", 3), ("duplicate", 2), ("drop_accel", 1), ("wrong_dlc", 1), ("unknown_id", 1),
+                        ("garbage", 1), ("swap", 1)):
+            rig.inject(kind, "thigh_r", n)
+        rig.silence("shank_r", 1.0)
+        _spin_for(executor, 1.3)
+        n_before = {s: len(got[s]) for s in SEGS}
+        assert rig.bus_off(0.4) == 4                                  # the four bridges' buses
+        _spin_for(executor, 0.45)
+        n_down = len(diags)
+        _spin_for(executor, 2.3, until=lambda: rig.finished.is_set())
+        _spin_for(executor, 0.6)
+    finally:
+        rig.stop()
+    st, v = _last_status(diags, "thigh_r")
+    assert int(v["duplicates"]) == 2 * 2                  # each duplicated sample = 2 repeated frames
+    assert int(v["orphan_gyro"]) == 2                      # drop_accel, and the wrong-DLC accel's twin
+    assert int(v["malformed_frames"]) == 2                 # wrong DLC accel + garbage status
+    assert int(v["unknown_ids"]) == 1
+    assert int(v["out_of_order"]) == 2                     # the swapped sample's two frames arrive late
+    assert int(v["bus_errors"]) >= 1 and int(v["bus_reopens"]) >= 1 and v["bus_state"] == "up"
+    _, vs = _last_status(diags, "shank_r")
+    assert int(vs["dropped_samples"]) >= 95               # 1 s silent at 100 Hz (plus the bus-off gap)
+    # The bus-off was reported as an ERROR while it lasted...
+    levels = [st.level for arr in diags[n_down - 8:n_down + 4] for st in arr.status if "pelvis imu" in st.name]
+    assert bytes([2]) in levels
+    # ...and publishing resumed by itself on every board.
+    for seg in SEGS:
+        assert len(got[seg]) > n_before[seg] + 100, f"{seg} did not resume"
+
+
+def test_calibration_file_is_applied(ros, tmp_path):
+    ctx, executor, add = ros
+    path = tmp_path / "board2.yaml"
+    save_sensor_calibration(path, SensorCalibration(2, 8, 1000, accel_offset_mps2=[0, 0, 0.2],
+                                                    gyro_bias_radps=[0, 0, 0.05], accel_residual_std_mps2=0.01))
+    channel = f"t-{uuid.uuid4().hex[:8]}"
+    src = synthetic_source(("pelvis", "thigh_r"), 100.0, 1.0)
+    bridge = add(CanBridgeNode(namespace="/thigh_r", context=ctx, parameter_overrides=[
+        Parameter("board_id", value=2), Parameter("channel", value=channel),
+        Parameter("sensor_calibration_file", value=str(path))]))
+    listener = add(Node("listener", context=ctx))
+    got = []
+    listener.create_subscription(Imu, "/thigh_r/imu/data_raw", got.append, IMU_QOS)
+    rig = SimulatedRig(src, {"pelvis": 1, "thigh_r": 2}, channel=channel, start_delay_s=0.3)
+    _spin_for(executor, 0.2)
+    rig.start()
+    try:
+        _spin_for(executor, 2.0, until=lambda: len(got) >= 80)
+    finally:
+        rig.stop()
+    assert len(got) >= 80 and bridge.stream.calibration_applied
+    assert got[10].linear_acceleration.z == pytest.approx(G - 0.2)
+    assert got[10].angular_velocity.z == pytest.approx(0.2 - 0.05, abs=6e-4)   # synthetic z = 0.1·(i+1)
+
+
+@pytest.mark.parametrize("overrides,match", [
+    ([Parameter("board_id", value=0)], "board_id"),
+    ([Parameter("board_id", value=16)], "board_id"),
+    ([Parameter("interface", value="nonsense")], "interface"),
+    ([Parameter("segment", value="arm_r")], "segment"),
+    ([Parameter("sensor_calibration_file", value="/nonexistent/cal.yaml")], "sensor_calibration_file"),
+    ([Parameter("expected_rate_hz", value=0.0)], "expected_rate_hz"),
+])
+def test_invalid_parameters_refuse_start(ros, overrides, match):
+    ctx, _, _ = ros
+    with pytest.raises(ParameterError, match=match):
+        CanBridgeNode(namespace="/thigh_r", context=ctx, parameter_overrides=overrides)
+
+
+def test_namespace_without_segment_is_refused(ros):
+    ctx, _, _ = ros
+    with pytest.raises(ParameterError, match="segment"):
+        CanBridgeNode(namespace="/", context=ctx)
+
+
+def test_calibration_for_another_board_is_refused(ros, tmp_path):
+    ctx, _, _ = ros
+    path = tmp_path / "b3.yaml"
+    save_sensor_calibration(path, SensorCalibration(3, 8, 1000))
+    with pytest.raises(ParameterError, match="board 3"):
+        CanBridgeNode(namespace="/thigh_r", context=ctx, parameter_overrides=[
+            Parameter("board_id", value=2), Parameter("sensor_calibration_file", value=str(path))])
+
+
+def test_executable_exits_with_one_clear_line():
+    env = dict(os.environ)
+    out = subprocess.run([sys.executable, "-m", "imu_driver.can_bridge_node", "--ros-args", "-r", "__ns:=/thigh_r",
+                          "-p", "board_id:=99"], capture_output=True, text=True, timeout=30, env=env)
+    assert out.returncode == 2
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert lines == [lines[0]] and lines[0].startswith("error: parameter 'board_id'")

@@ -1,0 +1,376 @@
+"""ROS 2 node: pairs ``<seg>/imu/data`` samples by stamp and publishes ``joint_angles``.
+
+The maths is :class:`joint_angles.core.JointAngleEstimator`; this node only pairs
+messages into instants, converts them, and reports. What a controller sees is
+documented in the package README ("What a controller sees").
+
+Pairing (depends only on stamps, so a replay pairs as the live run did):
+
+* a sample joins the pending instant whose samples all lie within ``sync_tolerance_s``
+  of its stamp (the tightest such instant), else it opens a new instant; with the
+  tolerance below half the sample period this grouping does not depend on arrival
+  order. The instant's stamp (and header) is that of the first segment in
+  ``segments`` order present in it;
+* an instant is published, oldest first, as soon as every segment has either
+  delivered its sample or delivered a newer one (RELIABLE delivery is in order per
+  publisher, so the older one will not come), or the segment is known absent;
+* otherwise it is published ``deadline_s`` after its first sample arrived, with the
+  joints of the missing segments NaN; a segment that missed a deadline is *absent*
+  and no longer waited for until it sends again;
+* a sample for an instant already published is dropped and counted (lagging).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import rclpy  # noqa: F401  (the node needs an rclpy context; run_node initialises it)
+from rclpy.node import Node
+from sensor_msgs.msg import Imu, JointState
+
+from imu_driver.contract import RIGHT_LEG_SEGMENTS, TOPIC_IMU, TOPIC_JOINT_ANGLES
+from imu_driver.ros_common import (IMU_QOS, JOINT_ANGLES_QOS, DiagnosticsPublisher, ParameterError, declare,
+                                   refuse_read_only_changes, run_node, stamp_to_ns)
+from imu_driver.rotations import xyzw_to_wxyz
+
+from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
+
+_LAG_MEMORY_S = 1.0  # a segment that dropped a late sample this recently is "lagging"
+# A stamp this far from the segments streaming right now is a clock fault, not a sample
+# time: accepting it would make every later sample of the others look late (or stale).
+_STAMP_JUMP_NS = 1_000_000_000
+_STREAMING_WALL_S = 0.5  # a segment is "streaming" if it delivered this recently
+
+
+class _Instant:
+    __slots__ = ("key_ns", "max_ns", "first_wall", "overdue", "samples", "headers")
+
+    def __init__(self, key_ns: int, first_wall: float):
+        self.key_ns = key_ns   # earliest member stamp
+        self.max_ns = key_ns   # latest member stamp
+        self.first_wall = first_wall
+        self.overdue = False   # past the deadline at a timer tick: times out at the next one
+        self.samples = {}   # seg -> w,x,y,z quaternion
+        self.headers = {}   # seg -> (stamp ns, std_msgs/Header)
+
+
+class _SegmentState:
+    __slots__ = ("newest_ns", "last_wall", "received", "late", "non_finite", "timeouts", "absent",
+                 "last_late_wall", "bad_stamp", "last_accept_wall")
+
+    def __init__(self):
+        self.newest_ns = -1
+        self.last_wall = None
+        self.received = 0
+        self.late = 0
+        self.non_finite = 0
+        self.timeouts = 0
+        self.absent = False
+        self.last_late_wall = -math.inf
+        self.bad_stamp = 0
+        self.last_accept_wall = -math.inf
+
+
+class JointAngleNode(Node):
+    """Joint angles of the worn segments as ``sensor_msgs/JointState`` on ``joint_angles``."""
+
+    def __init__(self, **kwargs):
+        super().__init__("joint_angle_node", **kwargs)
+        segments = declare(self, "segments", list(RIGHT_LEG_SEGMENTS),
+                           "Worn segments (contract names); joints whose two segments are listed are "
+                           "published. The first listed present segment stamps each instant.",
+                           read_only=True)
+        tol = declare(self, "sync_tolerance_s", 0.002,
+                      "Largest stamp difference (s) between any two segments' samples of one instant; "
+                      "keep it below half the sample period.", read_only=True, min_value=0.0, max_value=0.1)
+        self._deadline_s = declare(self, "deadline_s", 0.012,
+                                   "Wall time (s) an instant waits for a silent segment before it is "
+                                   "published with that segment's joints NaN (after deadline_s to "
+                                   "1.5 x deadline_s); about 1.2 sample periods.",
+                                   min_value=0.001, max_value=1.0)
+        sigma_deg = declare(self, "orientation_sigma_deg", 1.0,
+                            "1-sigma inclination error (deg) of each input orientation, for the published "
+                            "uncertainty.", read_only=True, min_value=0.0, max_value=45.0)
+        heading_on = declare(self, "heading_correction", True,
+                             "Correct the relative heading drift between segments (hinge constraint at "
+                             "knee and ankle, mean hip rotation at the hip).", read_only=True)
+        self._max_sigma = math.radians(declare(
+            self, "max_uncertainty_deg", 15.0,
+            "An angle whose 1-sigma uncertainty exceeds this (deg) is published as NaN.",
+            min_value=0.1, max_value=180.0))
+        diag_period = declare(self, "diagnostics_period_s", 1.0, "Period (s) of the /diagnostics summary.",
+                              read_only=True, min_value=0.05, max_value=60.0)
+        if not isinstance(segments, list) or not all(isinstance(s, str) for s in segments):
+            raise ParameterError(f"parameter 'segments' must be a list of segment names, got {segments!r}")
+        try:
+            self._estimator = JointAngleEstimator(
+                segments, HeadingCorrectionParameters(enabled=heading_on), math.radians(sigma_deg))
+        except ValueError as exc:
+            raise ParameterError(f"parameter 'segments': {exc}") from None
+        refuse_read_only_changes(self, ["segments", "sync_tolerance_s", "orientation_sigma_deg",
+                                        "heading_correction", "diagnostics_period_s"])
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self._segments = tuple(segments)
+        self._tol_ns = int(round(tol * 1e9))
+        self._names = list(self._estimator.names)
+        self._layout = self._estimator.layout
+        self._pending = []                 # _Instant, sorted by key_ns
+        self._last_published_ns = None
+        self._state = {s: _SegmentState() for s in self._segments}
+        self._published = 0
+        self._incomplete = 0
+        self._joint_status = {n: (DiagnosticsPublisher.WARN, "no data yet") for n in self._names}
+        self._last_extra_diag = -math.inf
+        self._diag_dirty = False
+
+        self._pub = self.create_publisher(JointState, TOPIC_JOINT_ANGLES, JOINT_ANGLES_QOS)
+        self._subs = [self.create_subscription(Imu, f"{seg}/{TOPIC_IMU}",
+                                               lambda msg, seg=seg: self._on_imu(msg, seg), IMU_QOS)
+                      for seg in self._segments]
+        self._diag = DiagnosticsPublisher(self, hardware_id="joint_angles", period_s=diag_period)
+        for name in self._names:
+            self._diag.add_task(name, lambda name=name: self._joint_diag(name))
+        self._diag.add_task("inputs", self._inputs_diag)
+        # Deadline checks four times per deadline (a silent segment shows within 1.5
+        # deadlines), but only while something waits: each executor wake-up costs more than
+        # a sample's whole processing, so the timer is cancelled when nothing is pending.
+        self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
+        self._timer_armed = True
+        self.get_logger().info(
+            f"joint angles {', '.join(self._names)} from {', '.join(self._segments)}; "
+            f"sync tolerance {tol * 1e3:.1f} ms, deadline {self._deadline_s * 1e3:.1f} ms, "
+            f"heading correction {'on' if heading_on else 'off'}, NaN above {math.degrees(self._max_sigma):.1f} deg")
+
+    # --- parameters ----------------------------------------------------------------------
+    def _on_set_parameters(self, params):
+        from rcl_interfaces.msg import SetParametersResult
+        for p in params:
+            if p.name == "deadline_s":
+                self._deadline_s = float(p.value)
+                self._timer.cancel()
+                self.destroy_timer(self._timer)
+                self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
+                self._timer_armed = True
+            elif p.name == "max_uncertainty_deg":
+                self._max_sigma = math.radians(float(p.value))
+        return SetParametersResult(successful=True)
+
+    # --- input ---------------------------------------------------------------------------
+    def _on_imu(self, msg: Imu, seg: str) -> None:
+        now = time.monotonic()
+        st = self._state[seg]
+        st.received += 1
+        st.last_wall = now
+        t_ns = stamp_to_ns(msg.header.stamp)
+        if not self._stamp_plausible(seg, t_ns, now):
+            st.bad_stamp += 1
+            self.get_logger().warning(
+                f"{seg}: stamp {t_ns * 1e-9:.3f} s is more than {_STAMP_JUMP_NS * 1e-9:.0f} s from the other "
+                f"segments' ({st.bad_stamp} rejected)", throttle_duration_sec=5.0)
+            return
+        if self._last_published_ns is not None and t_ns <= self._last_published_ns + self._tol_ns:
+            if st.absent:
+                # Back from silence: its first sample may be for an instant already out.
+                st.absent = False
+                st.newest_ns = max(st.newest_ns, t_ns)
+                self.get_logger().info(f"{seg}: samples again, its joints resume")
+                return
+            st.late += 1
+            st.last_late_wall = now
+            self.get_logger().warning(
+                f"{seg}: sample {t_ns * 1e-9:.3f} s arrived after its instant was published "
+                f"({st.late} dropped so far)", throttle_duration_sec=5.0)
+            return
+        if st.absent:
+            st.absent = False
+            self.get_logger().info(f"{seg}: samples again, its joints resume")
+        st.last_accept_wall = now
+        if t_ns > st.newest_ns:
+            st.newest_ns = t_ns
+        o = msg.orientation
+        q = xyzw_to_wxyz((o.x, o.y, o.z, o.w))
+        instant = self._instant_for(t_ns, seg, now)
+        instant.samples[seg] = q
+        instant.headers[seg] = (t_ns, msg.header)
+        self._flush(now)
+        self._arm_timer()
+
+    def _arm_timer(self) -> None:
+        needed = bool(self._pending) or self._diag_dirty
+        if needed and not self._timer_armed:
+            self._timer.reset()
+            self._timer_armed = True
+        elif not needed and self._timer_armed:
+            self._timer.cancel()
+            self._timer_armed = False
+
+    def _stamp_plausible(self, seg: str, t_ns: int, now: float) -> bool:
+        """False for a stamp far from those of the other segments streaming right now.
+
+        When nobody else is streaming (start, or all boards restarted together) any stamp
+        is accepted, and a common jump back in time restarts the pairing.
+        """
+        others = [st.newest_ns for s, st in self._state.items()
+                  if s != seg and now - st.last_accept_wall < _STREAMING_WALL_S]
+        if others:
+            return abs(t_ns - max(others)) <= _STAMP_JUMP_NS
+        if self._last_published_ns is not None and t_ns < self._last_published_ns - _STAMP_JUMP_NS:
+            self.get_logger().warning(f"stamps jumped back to {t_ns * 1e-9:.3f} s: pairing restarts")
+            self._last_published_ns = None
+            self._pending.clear()
+            for st in self._state.values():
+                st.newest_ns = -1
+        return True
+
+    def _instant_for(self, t_ns: int, seg: str, now: float) -> _Instant:
+        best, best_span = None, None
+        for inst in self._pending:
+            span = max(inst.max_ns, t_ns) - min(inst.key_ns, t_ns)
+            if span <= self._tol_ns and seg not in inst.samples and (best_span is None or span < best_span):
+                best, best_span = inst, span
+        if best is not None:
+            if t_ns < best.key_ns:
+                best.key_ns = t_ns  # stays in order: the span is far below the sample period
+            best.max_ns = max(best.max_ns, t_ns)
+            return best
+        inst = _Instant(t_ns, now)
+        i = len(self._pending)
+        while i > 0 and self._pending[i - 1].key_ns > t_ns:
+            i -= 1
+        self._pending.insert(i, inst)
+        return inst
+
+    def _on_timer(self) -> None:
+        # Two-phase timeout: an instant found past its deadline is only marked, and times
+        # out at the next tick. The executor runs a ready timer before ready
+        # subscriptions, so on a busy CPU the missing sample may already be queued:
+        # it gets one pass of the subscriptions to complete the instant first.
+        now = time.monotonic()
+        self._flush(now, timeouts=True)
+        for inst in self._pending:
+            if now - inst.first_wall >= self._deadline_s:
+                inst.overdue = True
+        self._publish_diag_if_dirty(now)
+        self._arm_timer()
+
+    def _flush(self, now: float, timeouts: bool = False) -> None:
+        while self._pending:
+            inst = self._pending[0]
+            limit = inst.key_ns + self._tol_ns
+            waiting = [s for s in self._segments
+                       if s not in inst.samples and not self._state[s].absent and self._state[s].newest_ns <= limit]
+            if waiting:
+                if not (timeouts and inst.overdue):
+                    return
+                for s in waiting:
+                    st = self._state[s]
+                    st.timeouts += 1
+                    st.absent = True
+                    self.get_logger().warning(
+                        f"{s}: no sample within {self._deadline_s * 1e3:.1f} ms of instant "
+                        f"{inst.key_ns * 1e-9:.3f} s; its joints are NaN until it returns",
+                        throttle_duration_sec=5.0)
+            self._pending.pop(0)
+            self._publish(inst, now)
+
+    # --- output --------------------------------------------------------------------------
+    def _publish(self, inst: _Instant, now: float) -> None:
+        ref = next(s for s in self._segments if s in inst.headers)
+        stamp_ns, header = inst.headers[ref]
+        sample = self._estimator.update_wxyz(stamp_ns * 1e-9, inst.samples)
+        if self._last_published_ns is None or inst.key_ns > self._last_published_ns:
+            self._last_published_ns = inst.key_ns
+        if len(inst.samples) < len(self._segments):
+            self._incomplete += 1
+        for s, q in inst.samples.items():
+            if not all(math.isfinite(float(v)) for v in q):
+                self._state[s].non_finite += 1
+                self.get_logger().warning(f"{s}: non-finite orientation in imu/data",
+                                          throttle_duration_sec=5.0)
+        positions = sample.angles.tolist()
+        efforts = sample.sigma.tolist()
+        changed = worse = False
+        for j, name in enumerate(self._names):
+            if sample.valid[j] and efforts[j] > self._max_sigma:
+                status = (DiagnosticsPublisher.WARN,
+                          f"NaN: uncertainty {math.degrees(efforts[j]):.1f} deg above max_uncertainty_deg")
+                positions[j] = math.nan
+                efforts[j] = math.nan
+            elif sample.valid[j]:
+                status = (DiagnosticsPublisher.OK, "valid")
+            else:
+                status = (DiagnosticsPublisher.ERROR, "NaN: " + self._explain(sample.reasons[j], now))
+            if status != self._joint_status[name]:
+                worse = worse or status[0] > self._joint_status[name][0]
+                self._joint_status[name] = status
+                changed = True
+        msg = JointState()
+        msg.header = header
+        msg.name = self._names
+        msg.position = positions
+        msg.effort = efforts
+        self._pub.publish(msg)
+        self._published += 1
+        if changed:
+            self._diag_dirty = True
+        self._publish_diag_if_dirty(now, force=worse)
+
+    def _publish_diag_if_dirty(self, now: float, force: bool = False) -> None:
+        # A joint changed state: tell /diagnostics now, not at the next summary. A joint
+        # getting worse is always told at once; recoveries at most once per 10 ms (a
+        # flapping input would flood it), the rest follows from the deadline timer.
+        if self._diag_dirty and (force or now - self._last_extra_diag >= 0.01):
+            self._diag_dirty = False
+            self._last_extra_diag = now
+            self._diag.publish()
+
+    def _explain(self, reason: str, now: float) -> str:
+        parts = []
+        for s in self._segments:
+            if f"segment {s} " not in reason:
+                continue
+            st = self._state[s]
+            if "not finite" in reason and f"segment {s} orientation" in reason:
+                parts.append(f"segment {s} orientation NaN")
+            elif now - st.last_late_wall < _LAG_MEMORY_S:
+                parts.append(f"segment {s} lagging (samples arrive after the deadline)")
+            elif st.last_wall is None:
+                parts.append(f"segment {s} missing (never received)")
+            else:
+                parts.append(f"segment {s} missing (silent for {now - st.last_wall:.3f} s)")
+        return "; ".join(parts) or reason
+
+    # --- diagnostics ---------------------------------------------------------------------
+    def _joint_diag(self, name: str):
+        level, message = self._joint_status[name]
+        return level, message, {}
+
+    def _inputs_diag(self):
+        now = time.monotonic()
+        values = {"instants_published": self._published, "instants_incomplete": self._incomplete}
+        worst = DiagnosticsPublisher.OK
+        silent = []
+        for s, st in self._state.items():
+            values[f"{s}.received"] = st.received
+            values[f"{s}.late_dropped"] = st.late
+            values[f"{s}.non_finite"] = st.non_finite
+            values[f"{s}.deadline_missed"] = st.timeouts
+            values[f"{s}.bad_stamp"] = st.bad_stamp
+            if st.last_wall is None or now - st.last_wall > 1.0:
+                silent.append(s)
+        for k, v in self._estimator.counters.items():
+            values[f"estimator.{k}"] = v
+        if silent:
+            worst = DiagnosticsPublisher.ERROR if len(silent) == len(self._segments) else DiagnosticsPublisher.WARN
+            return worst, f"no imu/data for > 1 s from {', '.join(silent)}", values
+        return worst, "all segments streaming", values
+
+
+def main(args=None):
+    sys.exit(run_node(JointAngleNode, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,222 @@
+"""JointAngleNode over real DDS: pairing, stamps, NaN input, missing sensor, controller QoS."""
+import math
+import re
+import time
+
+import numpy as np
+import pytest
+
+from rclpy.parameter import Parameter
+
+from imu_driver.contract import RIGHT_LEG_SEGMENTS, angles_to_joint_rotation, joint_names
+from imu_driver.ros_common import CONTROLLER_QOS, ParameterError, stamp_to_ns
+from imu_driver.rotations import Rotation
+from joint_angles.joint_angle_node import JointAngleNode
+
+PERIOD_NS = 10_000_000  # 100 Hz
+T0_NS = 1_700_000_000_000_000_000
+
+
+def posture(k):
+    """Right-leg segment orientations for instant k (zero hip rotation: no heading correction acts)."""
+    hip = [0.3 * math.sin(0.05 * k), 0.0, 0.0]
+    knee = [0.6 + 0.3 * math.sin(0.07 * k), 0.0, 0.0]
+    ankle = [0.1 * math.cos(0.05 * k), 0.0, 0.0]
+    pelvis = Rotation.from_euler("z", 0.4)
+    thigh = pelvis * angles_to_joint_rotation("hip", "r", np.array(hip))
+    shank = thigh * angles_to_joint_rotation("knee", "r", np.array(knee))
+    foot = shank * angles_to_joint_rotation("ankle", "r", np.array(ankle))
+    expect = {"hip_flexion_r": hip[0], "hip_adduction_r": 0.0, "hip_rotation_r": 0.0,
+              "knee_flexion_r": knee[0], "ankle_dorsiflexion_r": ankle[0]}
+    return {"pelvis": pelvis, "thigh_r": thigh, "shank_r": shank, "foot_r": foot}, expect
+
+
+def make_node(harness, **params):
+    overrides = [Parameter(k, value=v) for k, v in params.items()]
+    return harness.add_node(JointAngleNode(context=harness.context, parameter_overrides=overrides))
+
+
+def test_one_joint_state_per_instant_with_copied_stamps_despite_skew_and_order(harness):
+    make_node(harness, deadline_s=0.5)  # a long deadline: this test is about pairing, not timing
+    harness.imu_publishers(RIGHT_LEG_SEGMENTS)
+    harness.record()
+    harness.start()
+    harness.wait_matched()
+    rng = np.random.default_rng(7)
+    n = 40
+    sent = []
+    for k in range(n):
+        ori, expect = posture(k)
+        t_ns = T0_NS + k * PERIOD_NS
+        order = list(RIGHT_LEG_SEGMENTS)
+        rng.shuffle(order)  # arrival order must not matter
+        for seg in order:
+            skew = 0 if seg == "pelvis" else int(rng.integers(-1_000_000, 1_000_000))  # any two within 2 ms
+            harness.publish(seg, t_ns + skew, ori[seg], frame_id="world")
+        sent.append((t_ns, expect))
+        time.sleep(0.002)
+    assert harness.wait_for(lambda: len(harness.joint_states) >= n, timeout=10.0)
+    time.sleep(0.1)
+    got = harness.received()
+    assert len(got) == n, "exactly one JointState per instant"
+    for (t_ns, expect), (_, msg) in zip(sent, got):
+        assert stamp_to_ns(msg.header.stamp) == t_ns  # the pelvis sample's stamp, copied
+        assert msg.header.frame_id == "world"
+        assert tuple(msg.name) == joint_names("r")
+        assert len(msg.velocity) == 0
+        for name, pos, sigma in zip(msg.name, msg.position, msg.effort):
+            assert pos == pytest.approx(expect[name], abs=1e-9), name
+            assert 0.0 < sigma < math.radians(15.0)
+
+
+def test_nan_orientation_invalidates_its_joints_and_is_diagnosed(harness):
+    make_node(harness, deadline_s=0.5, diagnostics_period_s=30.0)
+    harness.imu_publishers(RIGHT_LEG_SEGMENTS)
+    harness.record()
+    harness.start()
+    harness.wait_matched()
+    for k in range(10):
+        ori, _ = posture(k)
+        for seg in RIGHT_LEG_SEGMENTS:
+            if seg == "shank_r" and 3 <= k < 7:
+                harness.publish(seg, T0_NS + k * PERIOD_NS, xyzw=(math.nan, 0.0, 0.0, 1.0))
+            else:
+                harness.publish(seg, T0_NS + k * PERIOD_NS, ori[seg])
+    assert harness.wait_for(lambda: len(harness.joint_states) >= 10)
+    got = [m for _, m in harness.received()]
+    names = list(got[0].name)
+    knee, ankle, hip = names.index("knee_flexion_r"), names.index("ankle_dorsiflexion_r"), names.index("hip_flexion_r")
+    for k, msg in enumerate(got):
+        bad = 3 <= k < 7
+        assert math.isnan(msg.position[knee]) == bad and math.isnan(msg.position[ankle]) == bad
+        assert math.isnan(msg.effort[knee]) == bad
+        assert math.isfinite(msg.position[hip])
+    # The state change was published at once (the periodic summary is 30 s away).
+    assert harness.wait_for(lambda: any("knee_flexion_r" in st.name and "shank_r orientation NaN" in st.message
+                                        for _, arr in harness.diagnostics for st in arr.status), timeout=2.0)
+    assert harness.wait_for(lambda: any("knee_flexion_r" in st.name and st.message == "valid"
+                                        and st.level == b"\x00" for _, arr in harness.diagnostics[-1:]
+                                        for st in arr.status), timeout=2.0)
+
+
+def test_bad_parameters_refuse_to_start(harness):
+    with pytest.raises(ParameterError, match="segments"):
+        JointAngleNode(context=harness.context, parameter_overrides=[Parameter("segments", value=["pelvis", "hand"])])
+    with pytest.raises(ParameterError, match="deadline_s"):
+        JointAngleNode(context=harness.context, parameter_overrides=[Parameter("deadline_s", value=-1.0)])
+
+
+def test_missing_sensor_across_processes_goes_nan_promptly_and_recovers(harness):
+    """The node in its own process; the foot's board stops for 0.6 s, then streams again."""
+    node_proc = harness.spawn(["-m", "joint_angles.joint_angle_node", "--ros-args",
+                               "-p", "deadline_s:=0.012", "-p", "diagnostics_period_s:=30.0"])
+    harness.imu_publishers(RIGHT_LEG_SEGMENTS)
+    harness.record()
+    harness.start()
+    harness.wait_matched(timeout=20.0)
+    n, stop_k, resume_k = 160, 50, 110
+    sent_wall = {}
+    start = time.monotonic()
+    for k in range(n):
+        ori, _ = posture(k)
+        t_ns = T0_NS + k * PERIOD_NS
+        # Real-time pacing at 100 Hz.
+        delay = start + k * 0.01 - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        sent_wall[t_ns] = time.monotonic()
+        for seg in RIGHT_LEG_SEGMENTS:
+            if seg == "foot_r" and stop_k <= k < resume_k:
+                continue
+            harness.publish(seg, t_ns, ori[seg])
+    assert harness.wait_for(lambda: len(harness.joint_states) >= n, timeout=10.0), \
+        f"received {len(harness.joint_states)} of {n}; node stderr: {node_proc.stderr}"
+    got = harness.received()
+    assert len(got) == n
+    names = list(got[0][1].name)
+    ankle = names.index("ankle_dorsiflexion_r")
+    for k, (t_recv, msg) in enumerate(got):
+        t_ns = stamp_to_ns(msg.header.stamp)
+        assert t_ns == T0_NS + k * PERIOD_NS
+        foot_missing = stop_k <= k < resume_k
+        # Never a stale ankle value while the foot is silent; back as soon as it returns
+        # (its first sample may miss an instant that no longer waited for it).
+        if k != resume_k:
+            assert math.isnan(msg.position[ankle]) == foot_missing, k
+        assert all(math.isfinite(p) for j, p in enumerate(msg.position) if j != ankle)
+    # The first instant without the foot: published after the deadline, not later.
+    t_first_nan = got[stop_k][0] - sent_wall[T0_NS + stop_k * PERIOD_NS]
+    # 12 ms deadline + up to two check periods (18 ms); slack for a shared 2-core machine.
+    assert t_first_nan < 0.060, f"NaN took {t_first_nan * 1e3:.1f} ms"
+    # While it is absent the others are not held back by a deadline per instant.
+    lat = [got[k][0] - sent_wall[T0_NS + k * PERIOD_NS] for k in range(stop_k + 5, resume_k)]
+    assert np.median(lat) < 0.010, f"median latency while foot absent {np.median(lat) * 1e3:.1f} ms"
+    # Diagnostics name the joint and the segment promptly (the periodic summary is 30 s away).
+    statuses = harness.diag_statuses()
+    bad = [t for t, st in statuses if "ankle_dorsiflexion_r" in st.name and "foot_r" in st.message
+           and st.level == b"\x02"]
+    assert bad, "no diagnostic named the invalid ankle"
+    assert bad[0] - sent_wall[T0_NS + stop_k * PERIOD_NS] < 0.1
+    assert any(st.message == "valid" and t > bad[0] for t, st in statuses if "ankle_dorsiflexion_r" in st.name)
+    # The knee never changed state, so diagnostics stay quiet about it beyond "valid".
+    assert all(st.message == "valid" for t, st in statuses if "knee_flexion_r" in st.name and t > bad[0])
+
+
+def test_example_controller_receives_angles_in_its_own_process(harness):
+    make_node(harness, deadline_s=0.5)
+    harness.imu_publishers(RIGHT_LEG_SEGMENTS)
+    harness.start()
+    ctrl = harness.spawn(["-m", "joint_angles.example_controller", "--count", "15", "--timeout", "30"])
+    harness.wait_matched(timeout=20.0, joint_state_publishers=1)
+    deadline = time.monotonic() + 25.0
+    while time.monotonic() < deadline and harness.node.count_subscribers("joint_angles") < 1:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    expect_by_stamp = {}
+    k = 0
+    while ctrl.poll() is None and time.monotonic() < deadline:
+        ori, expect = posture(k)
+        t_ns = T0_NS + k * PERIOD_NS
+        expect_by_stamp[t_ns] = expect["knee_flexion_r"]
+        for seg in RIGHT_LEG_SEGMENTS:
+            harness.publish(seg, t_ns, ori[seg])
+        k += 1
+        time.sleep(0.01)
+    out, err = ctrl.communicate(timeout=10.0)
+    assert ctrl.returncode == 0, err
+    lines = [ln for ln in out.splitlines() if re.match(r"^\d+ (track|hold)", ln)]
+    assert len(lines) == 15
+    for ln in lines:
+        stamp, action, joint, angle, sigma = ln.split()
+        assert action == "track" and joint == "knee_flexion_r"
+        assert float(angle) == pytest.approx(expect_by_stamp[int(stamp)], abs=1e-6)
+        assert 0.0 < float(sigma) < 0.1
+    assert CONTROLLER_QOS.depth == 1  # the QoS the example uses is the documented controller profile
+
+
+def test_a_board_with_a_wild_stamp_is_rejected_without_stalling_the_others(harness):
+    make_node(harness, deadline_s=0.05)
+    harness.imu_publishers(RIGHT_LEG_SEGMENTS)
+    harness.record()
+    harness.start()
+    harness.wait_matched()
+    n, bad = 30, range(10, 15)
+    for k in range(n):
+        ori, _ = posture(k)
+        t_ns = T0_NS + k * PERIOD_NS
+        for seg in RIGHT_LEG_SEGMENTS:
+            wild = seg == "shank_r" and k in bad
+            harness.publish(seg, t_ns + (100 * 10**9 if wild else 0), ori[seg])
+        time.sleep(0.01)
+    assert harness.wait_for(lambda: len(harness.joint_states) >= n, timeout=10.0)
+    time.sleep(0.2)
+    got = [m for _, m in harness.received()]
+    assert [stamp_to_ns(m.header.stamp) for m in got] == [T0_NS + k * PERIOD_NS for k in range(n)]
+    knee = list(got[0].name).index("knee_flexion_r")
+    hip = list(got[0].name).index("hip_flexion_r")
+    for k, msg in enumerate(got):
+        assert math.isfinite(msg.position[hip])
+        if k in bad:
+            assert math.isnan(msg.position[knee])
+        elif k > bad[-1] + 1:
+            assert math.isfinite(msg.position[knee]), k

@@ -1,0 +1,191 @@
+"""RecorderNode over real DDS: live messages → bag read back by rosbags and mcap; SIGKILL recovery."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from geometry_msgs.msg import QuaternionStamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import String
+
+from imu_driver.ros_common import CALIBRATION_QOS, IMU_QOS, JOINT_ANGLES_QOS, ParameterError
+from validation.bagio import BagReader, repair_bag
+from validation.record import RecorderNode
+
+
+@pytest.fixture
+def ctx():
+    c = Context()
+    rclpy.init(context=c)
+    yield c
+    rclpy.shutdown(context=c)
+
+
+def spin_until(executor, cond, timeout_s):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not cond():
+        executor.spin_once(timeout_sec=0.02)
+    return cond()
+
+
+def make_imu(i, frame="pelvis_imu"):
+    m = Imu()
+    m.header.frame_id = frame
+    m.header.stamp.sec, m.header.stamp.nanosec = divmod(5_000_000_000 + i * 10_000_000, 10**9)
+    m.angular_velocity.x = 0.001 * i
+    m.linear_acceleration.z = 9.81 + 1e-3 * i
+    m.orientation.w = 1.0
+    return m
+
+
+def test_records_live_topics_readable_by_rosbags_and_mcap(ctx, tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    src = rclpy.create_node("fake_rig", context=ctx)
+    imu_pub = src.create_publisher(Imu, "/pelvis/imu/data_raw", IMU_QOS)
+    cal_pub = src.create_publisher(QuaternionStamped, "/pelvis/calibration", CALIBRATION_QOS)
+    ja_pub = src.create_publisher(JointState, "/joint_angles", JOINT_ANGLES_QOS)
+    other_pub = src.create_publisher(String, "/chatter", 10)
+    cal = QuaternionStamped()
+    cal.header.frame_id = "pelvis"
+    cal.quaternion.z, cal.quaternion.w = 0.6, 0.8
+    cal_pub.publish(cal)  # latched before the recorder exists: must still be recorded
+
+    bag = tmp_path / "session"
+    rec = RecorderNode(context=ctx, parameter_overrides=[
+        Parameter("output", value=str(bag)), Parameter("subject_id", value="S07"),
+        Parameter("session_id", value="walk-2"), Parameter("board_ids", value=[1, 2, 3, 4]),
+        Parameter("firmware_versions", value=["1.2.0"] * 4), Parameter("discovery_period_s", value=0.1)])
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(src)
+    ex.add_node(rec)
+    assert spin_until(ex, lambda: imu_pub.get_subscription_count() > 0 and ja_pub.get_subscription_count() > 0
+                      and "/pelvis/calibration" in rec.counts and rec.counts["/pelvis/calibration"] > 0, 10.0)
+    n = 150
+    for i in range(n):
+        imu_pub.publish(make_imu(i))
+        ja_pub.publish(JointState(name=["hip_flexion_r"], position=[0.01 * i]))
+        other_pub.publish(String(data="not recorded"))
+        spin_until(ex, lambda: False, 0.005)  # 200 Hz: the contract's KEEP_LAST 10 writer is not a burst buffer
+    assert spin_until(ex, lambda: rec.counts.get("/pelvis/imu/data_raw") == n
+                      and rec.counts.get("/joint_angles") == n, 10.0), rec.counts
+    rec.close()
+    ex.shutdown()
+    rec.destroy_node()
+    src.destroy_node()
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with AnyReader([bag], default_typestore=ts) as ar:
+        by_topic = {}
+        for c, t, d in ar.messages():
+            by_topic.setdefault(c.topic, []).append(ar.deserialize(d, c.msgtype))
+        qos = {c.topic: c.ext.offered_qos_profiles for c in ar.connections}
+    assert "/chatter" not in by_topic
+    np.testing.assert_array_equal([m.angular_velocity.x for m in by_topic["/pelvis/imu/data_raw"]],
+                                  0.001 * np.arange(n))
+    assert [m.header.stamp.nanosec for m in by_topic["/pelvis/imu/data_raw"]][:3] == [0, 10_000_000, 20_000_000]
+    np.testing.assert_array_equal([m.position[0] for m in by_topic["/joint_angles"]], 0.01 * np.arange(n))
+    assert len(by_topic["/pelvis/calibration"]) == 1 and by_topic["/pelvis/calibration"][0].quaternion.z == 0.6
+    assert qos["/pelvis/calibration"][0].durability.name == "TRANSIENT_LOCAL"
+    assert qos["/joint_angles"][0].reliability.name == "RELIABLE"
+    info = json.loads(by_topic["/session_info"][0].data)
+    assert info["subject_id"] == "S07" and info["rig"][2]["board_id"] == 3
+
+    with open(next(bag.glob("*.mcap")), "rb") as f:
+        decoded = {}
+        for _, c, _, d in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            decoded.setdefault(c.topic, []).append(d)
+    assert set(decoded) == set(by_topic)
+    assert {t: len(v) for t, v in decoded.items()} == {t: len(v) for t, v in by_topic.items()}
+    assert [m.linear_acceleration.z for m in decoded["/pelvis/imu/data_raw"]] == \
+        [m.linear_acceleration.z for m in by_topic["/pelvis/imu/data_raw"]]
+    assert [list(m.position) for m in decoded["/joint_angles"]] == [list(m.position) for m in by_topic["/joint_angles"]]
+
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
+    assert counts["/pelvis/imu/data_raw"] == n and counts["/joint_angles"] == n and counts["/pelvis/calibration"] == 1
+    assert meta["message_count"] == sum(counts.values())
+    assert BagReader(bag).session_info()["session_id"] == "walk-2"
+
+
+def test_explicit_topic_list_and_bad_parameters(ctx, tmp_path):
+    with pytest.raises(ParameterError, match="'topics'"):
+        RecorderNode(context=ctx, parameter_overrides=[Parameter("output", value=str(tmp_path / "a")),
+                                                       Parameter("topics", value=["relative/name"])])
+    with pytest.raises(ParameterError, match="'segments'"):
+        RecorderNode(context=ctx, parameter_overrides=[Parameter("output", value=str(tmp_path / "b")),
+                                                       Parameter("segments", value=["pelvis", "arm"])])
+    with pytest.raises(ParameterError, match="'compression'"):
+        RecorderNode(context=ctx, parameter_overrides=[Parameter("output", value=str(tmp_path / "c")),
+                                                       Parameter("compression", value="bz2")])
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(ParameterError, match="'output'.*cannot create"):
+        RecorderNode(context=ctx, parameter_overrides=[Parameter("output", value=str(blocker / "bag"))])
+
+
+def test_record_cli_bad_output_exits_2(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    out = subprocess.run([sys.executable, "-m", "validation.record", "--ros-args", "-p",
+                          f"output:={blocker}/bag"], capture_output=True, text=True, timeout=60, env=os.environ)
+    assert out.returncode == 2
+    assert "cannot create the bag directory" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_sigkill_recovery(ctx, tmp_path):
+    """A recorder subprocess killed with SIGKILL: repair recovers everything but the last second."""
+    bag = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "validation.record", "--ros-args",
+                             "-p", f"output:={bag}", "-p", "flush_period_s:=0.5",
+                             "-p", "discovery_period_s:=0.1", "-p", "compression:=lz4"],
+                            env=os.environ, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        node = rclpy.create_node("fake_pelvis", context=ctx)
+        pub = node.create_publisher(Imu, "/pelvis/imu/data_raw", IMU_QOS)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        assert spin_until(ex, lambda: pub.get_subscription_count() > 0, 20.0), "recorder never subscribed"
+        time.sleep(0.5)  # let the reliable reader match fully
+        sent_at = []
+        t0 = time.monotonic()
+        i = 0
+        while time.monotonic() - t0 < 3.0:  # 3 s at 200 Hz
+            pub.publish(make_imu(i))
+            sent_at.append(time.monotonic())
+            i += 1
+            time.sleep(0.005)
+        kill_time = time.monotonic()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        ex.shutdown()
+        node.destroy_node()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    with pytest.raises(Exception):
+        BagReader(bag)  # no footer yet
+    repair_bag(bag)
+    r = BagReader(bag)
+    msgs = [m for m in r.messages(["/pelvis/imu/data_raw"])]
+    from validation.bagio import header_stamp_ns
+    got = sorted((header_stamp_ns(m.data) - 5_000_000_000) // 10_000_000 for m in msgs)
+    assert got == list(range(len(got))), "recovered messages are not a gap-free prefix"
+    sent_before = sum(1 for t in sent_at if t <= kill_time - 1.0)
+    assert sent_before <= len(got) <= len(sent_at), (len(got), sent_before, len(sent_at))
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["message_count"] == r.message_count

@@ -1,0 +1,845 @@
+"""rosbag2 bags with MCAP storage: writing (crash tolerant), reading, repairing, decoding.
+
+A bag is a directory ``<name>/`` holding ``metadata.yaml`` (rosbag2 format version 9,
+what Jazzy's ``ros2 bag info`` reads) and one or more MCAP files ``<name>_<i>.mcap``
+(profile ``ros2``, schemas ``ros2msg`` with the full message definitions, messages
+``cdr``-serialized, chunked, chunk compression none/lz4/zstd).
+
+Crash tolerance: :class:`BagWriter` closes the open chunk and flushes it to the OS
+every ``flush_period_s`` (≤ 1 s) and rewrites ``metadata.yaml`` then, so a process
+killed with SIGKILL leaves everything up to the last flush on disk.  Such a file has
+no MCAP summary/footer; :func:`repair_bag` rewrites it from its readable records
+(dropping the torn tail) and rebuilds ``metadata.yaml``.
+
+Times are integer nanoseconds; ``log_time`` is the recorder's receive time (as
+rosbag2 records), the sample time is in each message's ``header.stamp``.
+
+No rclpy import at module level: the reader, writer and repair run without ROS
+(the optional decoders import message classes lazily).
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROSBAG2_VERSION = 9
+STORAGE_ID = "mcap"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+COMPRESSIONS = ("none", "lz4", "zstd")
+SESSION_INFO_TOPIC = "/session_info"
+SESSION_METADATA_NAME = "marcha_session"
+# Duration rosbag2 writes for "infinite" (deadline, lifespan, lease).
+_INFINITE = {"sec": 9223372036, "nsec": 854775807}
+
+
+class BagError(Exception):
+    """A bag cannot be read or written; ``str()`` is one line naming the file and the problem."""
+
+    def __init__(self, path, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+# --- QoS as rosbag2 stores it ------------------------------------------------------------------
+
+def qos_dict(history="keep_last", depth=10, reliability="reliable", durability="volatile",
+             liveliness="automatic") -> dict:
+    """One offered QoS profile in rosbag2 v9 metadata form (infinite durations)."""
+    return {"history": history, "depth": int(depth), "reliability": reliability,
+            "durability": durability, "deadline": dict(_INFINITE), "lifespan": dict(_INFINITE),
+            "liveliness": liveliness, "liveliness_lease_duration": dict(_INFINITE),
+            "avoid_ros_namespace_conventions": False}
+
+
+def _policy_name(value) -> str:
+    name = getattr(value, "name", str(value)).lower()
+    return name if name != "system_default" else "system_default"
+
+
+def _duration_dict(d) -> dict:
+    ns = getattr(d, "nanoseconds", None)
+    if ns is None or ns <= 0 or ns >= 2**63 - 1:
+        # rmw reports 0 or a huge value for "unset/infinite"; rosbag2 writes the max.
+        return dict(_INFINITE)
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    if sec >= 2**31 - 1:
+        return dict(_INFINITE)
+    return {"sec": sec, "nsec": nsec}
+
+
+def qos_profile_to_dict(qos) -> dict:
+    """rclpy ``QoSProfile`` (e.g. from ``get_publishers_info_by_topic``) → v9 dict."""
+    return {"history": _policy_name(qos.history), "depth": int(qos.depth),
+            "reliability": _policy_name(qos.reliability), "durability": _policy_name(qos.durability),
+            "deadline": _duration_dict(qos.deadline), "lifespan": _duration_dict(qos.lifespan),
+            "liveliness": _policy_name(qos.liveliness),
+            "liveliness_lease_duration": _duration_dict(qos.liveliness_lease_duration),
+            "avoid_ros_namespace_conventions": bool(qos.avoid_ros_namespace_conventions)}
+
+
+def qos_profile_from_dicts(profiles: list, fallback_depth: int = 10):
+    """rclpy ``QoSProfile`` to replay a topic as it was offered (first recorded publisher).
+
+    Transient-local is kept only when every recorded publisher offered it, reliable
+    only when every one did (what a subscriber to all of them would have got).
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    profiles = [p for p in (profiles or []) if isinstance(p, dict)]
+    if not profiles:
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=fallback_depth,
+                          reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    reliable = all(str(p.get("reliability", "")).lower() == "reliable" for p in profiles)
+    latched = all(str(p.get("durability", "")).lower() == "transient_local" for p in profiles)
+    depth = max(int(p.get("depth", 0) or 0) for p in profiles) or fallback_depth
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(1, depth),
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+# --- message definitions -----------------------------------------------------------------------
+
+_TYPESTORE = None
+_TYPESTORE_LOCK = threading.Lock()
+
+
+def _typestore():
+    global _TYPESTORE
+    if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+    return _TYPESTORE
+
+
+def _find_msg_file(type_name: str) -> Path | None:
+    pkg, _, name = type_name.split("/")
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        share = Path(get_package_share_directory(pkg))
+        cand = share / "msg" / f"{name}.msg"
+        if cand.is_file():
+            return cand
+    except Exception:  # no ament index or package: try the python package next to it
+        pass
+    try:
+        mod = importlib.import_module(f"{pkg}.msg")
+        for parent in Path(mod.__file__).resolve().parents:
+            cand = parent / "share" / pkg / "msg" / f"{name}.msg"
+            if cand.is_file():
+                return cand
+    except Exception:
+        pass
+    return None
+
+
+def _register_from_share(ts, type_name: str, depth: int = 0) -> None:
+    """Register ``type_name`` (and what it uses) in the typestore from its installed .msg."""
+    from rosbags.typesys import get_types_from_msg
+    if type_name in ts.fielddefs or depth > 8:
+        return
+    path = _find_msg_file(type_name)
+    if path is None:
+        raise KeyError(type_name)
+    types = get_types_from_msg(path.read_text(), type_name)
+    ts.register(types)
+    for _, (_, fields) in types.items():
+        for _, desc in fields:
+            for part in re.findall(r"[A-Za-z0-9_]+/(?:msg/)?[A-Za-z0-9_]+", repr(desc)):
+                dep = part if "/msg/" in part else part.replace("/", "/msg/")
+                if dep not in ts.fielddefs:
+                    try:
+                        _register_from_share(ts, dep, depth + 1)
+                    except KeyError:
+                        pass
+
+
+def message_definition(type_name: str) -> tuple:
+    """``(definition text, RIHS01 type hash)`` of a ROS 2 message type ``pkg/msg/Name``.
+
+    The text is the ``ros2msg`` concatenated form rosbag2 embeds (the type, then each
+    dependency after a ``====`` line and ``MSG: pkg/Name``).  Raises KeyError for an
+    unknown type.
+    """
+    with _TYPESTORE_LOCK:
+        ts = _typestore()
+        if type_name not in ts.fielddefs:
+            _register_from_share(ts, type_name)
+        text, _ = ts.generate_msgdef(type_name, ros_version=2)
+        try:
+            rihs = ts.hash_rihs01(type_name)
+        except Exception:  # hashing needs every dependency; the hash is informative only
+            rihs = ""
+    return text, rihs
+
+
+def message_class(type_name: str):
+    """The rclpy message class for ``pkg/msg/Name`` (ImportError/AttributeError if absent)."""
+    pkg, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+# --- writer ------------------------------------------------------------------------------------
+
+@dataclass
+class TopicInfo:
+    """One topic of a bag: type, offered QoS profiles (v9 dicts), message count."""
+    name: str
+    type: str
+    offered_qos_profiles: list = field(default_factory=list)
+    message_count: int = 0
+    type_description_hash: str = ""
+
+
+@dataclass
+class _FileStats:
+    path: str
+    start_ns: int | None = None
+    end_ns: int | None = None
+    count: int = 0
+
+
+def _yaml_dump(data) -> str:
+    return yaml.safe_dump(data, default_flow_style=False, sort_keys=False)
+
+
+def _atomic_write(path: Path, text: str, fsync: bool = True) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf8") as f:
+        f.write(text)
+        f.flush()
+        if fsync:
+            os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def build_metadata(bag_name_files: list, topics: list, compression: str, custom_data: dict | None,
+                   ros_distro: str = "jazzy") -> dict:
+    """The ``metadata.yaml`` document (rosbag2 v9) from per-file stats and topics."""
+    starts = [f.start_ns for f in bag_name_files if f.start_ns is not None]
+    ends = [f.end_ns for f in bag_name_files if f.end_ns is not None]
+    start = min(starts) if starts else 0
+    duration = (max(ends) - start) if ends else 0
+    files = [{"path": f.path,
+              "starting_time": {"nanoseconds_since_epoch": int(f.start_ns or 0)},
+              "duration": {"nanoseconds": int((f.end_ns - f.start_ns) if f.count else 0)},
+              "message_count": int(f.count)} for f in bag_name_files]
+    return {"rosbag2_bagfile_information": {
+        "version": ROSBAG2_VERSION,
+        "storage_identifier": STORAGE_ID,
+        "duration": {"nanoseconds": int(duration)},
+        "starting_time": {"nanoseconds_since_epoch": int(start)},
+        "message_count": int(sum(f.count for f in bag_name_files)),
+        "topics_with_message_count": [
+            {"topic_metadata": {"name": t.name, "type": t.type, "serialization_format": "cdr",
+                                "offered_qos_profiles": list(t.offered_qos_profiles),
+                                "type_description_hash": t.type_description_hash},
+             "message_count": int(t.message_count)} for t in topics],
+        "compression_format": "",
+        "compression_mode": "",
+        "relative_file_paths": [f.path for f in bag_name_files],
+        "files": files,
+        "custom_data": dict(custom_data or {}) or None,
+        "ros_distro": ros_distro,
+    }}
+
+
+class BagWriter:
+    """Writes a rosbag2 directory with MCAP storage, flushing at least every ``flush_period_s``.
+
+    ``path``: the bag directory (must not exist; its parent is created).
+    ``compression``: chunk compression, one of none/lz4/zstd.
+    ``split_size_bytes`` / ``split_duration_s``: start a new MCAP file when the current
+    one exceeds either (0 = never).  ``chunk_size``: bytes buffered before a chunk is
+    written regardless of time.  Not thread-safe by itself beyond an internal lock
+    around each call (an executor's callbacks and timers may call from several threads).
+
+    ``fsync``: force each flush to the disk (a recorder wants it; an offline tool need not).
+    ``live_metadata``: rewrite metadata.yaml at every flush (crash recovery without
+    repair for ``ros2 bag info``); else only at open and close.
+
+    Write errors (disk full, I/O error) raise :class:`BagError` once and put the writer
+    in a failed state: later writes raise too, everything flushed before stays on disk
+    and :func:`repair_bag` makes it readable.
+    """
+
+    def __init__(self, path, compression: str = "zstd", flush_period_s: float = 0.5,
+                 split_size_bytes: int = 0, split_duration_s: float = 0.0,
+                 chunk_size: int = 1 << 20, custom_data: dict | None = None, fsync: bool = True,
+                 live_metadata: bool = True):
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
+        if not 0.0 < flush_period_s <= 1.0:
+            raise ValueError(f"flush_period_s must be in (0, 1], got {flush_period_s}")
+        self.path = Path(path)
+        self.compression = compression
+        self.flush_period_s = float(flush_period_s)
+        self.split_size_bytes = int(split_size_bytes)
+        self.split_duration_ns = int(split_duration_s * 1e9)
+        self.chunk_size = int(chunk_size)
+        self.custom_data = dict(custom_data or {})
+        self._fsync = fsync
+        self._live_metadata = live_metadata
+        self._lock = threading.RLock()
+        self._topics: dict = {}          # name -> TopicInfo
+        self._files: list = []           # _FileStats
+        self._mcap_metadata: list = []   # (name, dict): repeated in every split file
+        self._writer = None
+        self._stream = None
+        self._channel_ids: dict = {}     # topic -> channel id in the current file
+        self._schema_ids: dict = {}      # type -> schema id in the current file
+        self._last_flush = time.monotonic()
+        self.failed: BagError | None = None
+        self.closed = False
+        if self.path.exists():
+            raise BagError(self.path, "already exists; choose a new bag directory")
+        try:
+            self.path.mkdir(parents=True)
+        except OSError as exc:
+            raise BagError(self.path, f"cannot create the bag directory: {exc.strerror}") from None
+        self._open_file()
+        self._write_metadata_yaml()
+
+    # -- file management
+    def _open_file(self) -> None:
+        from mcap.writer import CompressionType, Writer
+        name = f"{self.path.name}_{len(self._files)}.mcap"
+        try:
+            self._stream = open(self.path / name, "xb")
+        except OSError as exc:
+            raise BagError(self.path / name, f"cannot create: {exc.strerror}") from None
+        comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+        self._writer = Writer(self._stream, chunk_size=self.chunk_size, compression=comp[self.compression])
+        self._writer.start(profile="ros2", library="marcha validation.bagio (mcap python)")
+        self._files.append(_FileStats(path=name))
+        self._channel_ids = {}
+        self._schema_ids = {}
+        for topic in self._topics.values():
+            self._register_channel(topic)
+        for name_, data in self._mcap_metadata:
+            self._writer.add_metadata(name_, data)
+        self._flush_stream()
+
+    def _register_channel(self, topic: TopicInfo) -> None:
+        if topic.type not in self._schema_ids:
+            text, _ = message_definition(topic.type)
+            self._schema_ids[topic.type] = self._writer.register_schema(
+                name=topic.type, encoding="ros2msg", data=text.encode())
+        self._channel_ids[topic.name] = self._writer.register_channel(
+            topic=topic.name, message_encoding="cdr", schema_id=self._schema_ids[topic.type],
+            metadata={"offered_qos_profiles": _yaml_dump(topic.offered_qos_profiles),
+                      "topic_type_hash": topic.type_description_hash})
+
+    def _finish_file(self) -> None:
+        stats = self._files[-1]
+        self._writer.add_metadata("rosbag2", {"serialized_metadata": _yaml_dump(
+            build_metadata([stats], list(self._topics.values()), self.compression,
+                           self.custom_data)["rosbag2_bagfile_information"])})
+        self._writer.finish()
+        self._stream.flush()
+        if self._fsync:
+            os.fsync(self._stream.fileno())
+        self._stream.close()
+        self._writer = None
+
+    def _flush_stream(self) -> None:
+        self._writer.flush()
+        if self._fsync:
+            os.fsync(self._stream.fileno())
+
+    def _fail(self, exc: OSError, what: str) -> BagError:
+        self.failed = BagError(self.path, f"{what} failed: {exc.strerror or exc}; "
+                                          f"data flushed before is kept (run repair on the bag)")
+        try:  # a metadata.yaml describing what did reach the disk, if there is room for it
+            self._write_metadata_yaml()
+        except OSError:
+            pass
+        return self.failed
+
+    def _check(self) -> None:
+        if self.failed is not None:
+            raise self.failed
+        if self.closed:
+            raise BagError(self.path, "writer is closed")
+
+    # -- public API
+    def add_topic(self, name: str, type_name: str, offered_qos_profiles: list | None = None) -> TopicInfo:
+        """Declare a topic (idempotent for the same type; a new type raises BagError)."""
+        with self._lock:
+            self._check()
+            if name in self._topics:
+                if self._topics[name].type != type_name:
+                    raise BagError(self.path, f"topic {name} already recorded as {self._topics[name].type}, "
+                                              f"not {type_name}")
+                return self._topics[name]
+            try:
+                _, rihs = message_definition(type_name)
+            except KeyError:
+                raise BagError(self.path, f"no message definition found for {type_name} (topic {name})") from None
+            topic = TopicInfo(name, type_name, list(offered_qos_profiles or []), 0, rihs)
+            self._topics[name] = topic
+            try:
+                self._register_channel(topic)
+            except OSError as exc:
+                raise self._fail(exc, "writing") from None
+            return topic
+
+    def add_metadata(self, name: str, data: dict) -> None:
+        """An MCAP metadata record (string → string), repeated in every split file."""
+        data = {str(k): str(v) for k, v in data.items()}
+        with self._lock:
+            self._check()
+            self._mcap_metadata.append((name, data))
+            try:
+                self._writer.add_metadata(name, data)
+            except OSError as exc:
+                raise self._fail(exc, "writing") from None
+
+    def write(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        """Append one serialized (CDR) message; flushes/splits when due."""
+        with self._lock:
+            self._check()
+            stats = self._files[-1]
+            if self._split_due(stats, log_time_ns):
+                try:
+                    self._finish_file()
+                    self._open_file()
+                except OSError as exc:
+                    raise self._fail(exc, "splitting") from None
+                stats = self._files[-1]
+            try:
+                self._writer.add_message(self._channel_ids[topic], log_time_ns, data, log_time_ns)
+            except OSError as exc:
+                raise self._fail(exc, "writing") from None
+            if stats.start_ns is None or log_time_ns < stats.start_ns:
+                stats.start_ns = log_time_ns
+            if stats.end_ns is None or log_time_ns > stats.end_ns:
+                stats.end_ns = log_time_ns
+            stats.count += 1
+            self._topics[topic].message_count += 1
+            if time.monotonic() - self._last_flush >= self.flush_period_s:
+                self.flush()
+
+    def _split_due(self, stats: _FileStats, log_time_ns: int) -> bool:
+        if stats.count == 0:
+            return False
+        if self.split_size_bytes and self._stream.tell() >= self.split_size_bytes:
+            return True
+        return bool(self.split_duration_ns and log_time_ns - stats.start_ns >= self.split_duration_ns)
+
+    def flush(self) -> None:
+        """Close the open chunk, push it to disk and rewrite metadata.yaml (call ≥ 1 Hz)."""
+        with self._lock:
+            if self.failed is not None or self.closed:
+                return
+            self._last_flush = time.monotonic()
+            try:
+                self._flush_stream()
+                if self._live_metadata:
+                    self._write_metadata_yaml()
+            except OSError as exc:
+                raise self._fail(exc, "flushing") from None
+
+    def _write_metadata_yaml(self) -> None:
+        doc = build_metadata(self._files, list(self._topics.values()), self.compression, self.custom_data)
+        _atomic_write(self.path / "metadata.yaml", _yaml_dump(doc), fsync=self._fsync)
+
+    @property
+    def message_count(self) -> int:
+        return sum(f.count for f in self._files)
+
+    @property
+    def topics(self) -> dict:
+        return dict(self._topics)
+
+    def close(self) -> None:
+        """Finish the MCAP file(s) (summary, indexes, footer) and write the final metadata.yaml."""
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            if self.failed is not None:
+                return
+            try:
+                self._finish_file()
+                self._write_metadata_yaml()
+            except OSError as exc:
+                raise self._fail(exc, "closing") from None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# --- reader ------------------------------------------------------------------------------------
+
+@dataclass
+class BagMessage:
+    topic: str
+    type: str
+    log_time_ns: int
+    data: bytes
+
+
+def _has_footer(path: Path) -> bool:
+    size = path.stat().st_size
+    if size < 8 + 37:
+        return False
+    with open(path, "rb") as f:
+        f.seek(-8, 2)
+        return f.read(8) == MCAP_MAGIC
+
+
+class BagReader:
+    """Reads a rosbag2 MCAP bag (directory with metadata.yaml, a directory of .mcap files,
+    or one .mcap file).  Every problem raises :class:`BagError` naming the file."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not self.path.exists():
+            raise BagError(self.path, "no such bag")
+        self.metadata = None
+        if self.path.is_dir():
+            meta = self.path / "metadata.yaml"
+            if meta.is_file():
+                try:
+                    doc = yaml.safe_load(meta.read_text())
+                    self.metadata = doc["rosbag2_bagfile_information"]
+                    storage = self.metadata.get("storage_identifier")
+                    rel = list(self.metadata.get("relative_file_paths") or [])
+                except Exception as exc:
+                    raise BagError(meta, f"not a rosbag2 metadata file ({type(exc).__name__}: {exc})") from None
+                if storage != STORAGE_ID:
+                    raise BagError(meta, f"storage {storage!r} is not supported (only mcap)")
+                self.files = [self.path / r for r in rel]
+            else:
+                self.files = sorted(self.path.glob("*.mcap"))
+            if not self.files:
+                raise BagError(self.path, "contains no MCAP file")
+        else:
+            self.files = [self.path]
+        for f in self.files:
+            if not f.is_file():
+                raise BagError(f, "listed in metadata.yaml but missing")
+            with open(f, "rb") as fh:
+                if fh.read(8) != MCAP_MAGIC:
+                    raise BagError(f, "not an MCAP file (bad magic)")
+            if not _has_footer(f):
+                raise BagError(f, "truncated (no MCAP footer: recorder killed or disk full?); "
+                                  "run `ros2 run validation repair` on the bag")
+        self.topics: dict = {}
+        self.mcap_metadata: dict = {}
+        self._summaries = []
+        for f in self.files:
+            self._read_summary(f)
+
+    def _read_summary(self, f: Path) -> None:
+        from mcap.reader import make_reader
+        try:
+            with open(f, "rb") as fh:
+                reader = make_reader(fh)
+                summary = reader.get_summary()
+                if summary is None:
+                    raise BagError(f, "MCAP file has no summary section")
+                header = reader.get_header()
+                if header.profile != "ros2":
+                    raise BagError(f, f"MCAP profile {header.profile!r} is not ros2")
+                meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(f, f"corrupt MCAP ({type(exc).__name__}: {exc})") from None
+        self._summaries.append(summary)
+        for name, data in meta.items():
+            if name != "rosbag2":
+                self.mcap_metadata.setdefault(name, data)
+        counts = summary.statistics.channel_message_counts if summary.statistics else {}
+        for cid, ch in summary.channels.items():
+            schema = summary.schemas.get(ch.schema_id)
+            if ch.message_encoding != "cdr" or schema is None:
+                continue
+            qos = []
+            if "offered_qos_profiles" in ch.metadata:
+                try:
+                    qos = yaml.safe_load(ch.metadata["offered_qos_profiles"]) or []
+                except yaml.YAMLError:
+                    qos = []
+            t = self.topics.setdefault(ch.topic, TopicInfo(ch.topic, schema.name, qos, 0,
+                                                           ch.metadata.get("topic_type_hash", "")))
+            t.message_count += counts.get(cid, 0)
+
+    @property
+    def message_count(self) -> int:
+        return sum(t.message_count for t in self.topics.values())
+
+    @property
+    def start_ns(self) -> int | None:
+        s = [x.statistics.message_start_time for x in self._summaries if x.statistics and x.statistics.message_count]
+        return min(s) if s else None
+
+    @property
+    def end_ns(self) -> int | None:
+        s = [x.statistics.message_end_time for x in self._summaries if x.statistics and x.statistics.message_count]
+        return max(s) if s else None
+
+    def messages(self, topics=None, ordered: bool = True):
+        """Yield :class:`BagMessage` in log-time order (files in order), optionally only ``topics``.
+
+        ``ordered=False``: in file order (as written: receive order for a recorded bag), faster.
+        """
+        from mcap.reader import make_reader
+        wanted = None if topics is None else set(topics)
+        for f in self.files:
+            try:
+                with open(f, "rb") as fh:
+                    reader = make_reader(fh)
+                    for schema, channel, msg in reader.iter_messages(
+                            topics=None if wanted is None else list(wanted), log_time_order=ordered):
+                        if channel.message_encoding != "cdr" or schema is None:
+                            continue
+                        yield BagMessage(channel.topic, schema.name, msg.log_time, msg.data)
+            except BagError:
+                raise
+            except Exception as exc:
+                raise BagError(f, f"corrupt MCAP data ({type(exc).__name__}: {exc})") from None
+
+    def session_info(self) -> dict:
+        """The session context (subject, session, rig) the recorder stored, or {}."""
+        meta = self.mcap_metadata.get(SESSION_METADATA_NAME)
+        if meta and "json" in meta:
+            try:
+                return json.loads(meta["json"])
+            except ValueError:
+                pass
+        return {}
+
+
+# --- repair ------------------------------------------------------------------------------------
+
+@dataclass
+class RepairReport:
+    file: str
+    messages: int
+    last_log_time_ns: int | None
+    torn_bytes: int
+    problem: str
+
+
+def _salvage_file(src: Path):
+    """Read the complete records of an MCAP file until the first torn/corrupt one.
+
+    Returns (schemas, channels, metadata list, messages list, consumed bytes, problem).
+    """
+    from mcap.records import Channel, Chunk, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader, breakup_chunk
+    schemas, channels, metas, messages = {}, {}, [], []
+    problem = ""
+    consumed = 0
+    with open(src, "rb") as fh:
+        reader = StreamReader(fh, emit_chunks=True, validate_crcs=True)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Chunk):
+                    # a chunk is all-or-nothing: decode it fully before keeping any of it
+                    inner = breakup_chunk(rec, validate_crc=True)
+                    for r in inner:
+                        if isinstance(r, Schema):
+                            schemas[r.id] = r
+                        elif isinstance(r, Channel):
+                            channels[r.id] = r
+                        elif isinstance(r, Message):
+                            messages.append(r)
+                elif isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    messages.append(rec)
+                elif isinstance(rec, Metadata):
+                    if rec.name != "rosbag2":
+                        metas.append(rec)
+                consumed = fh.tell()
+        except Exception as exc:
+            problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    return schemas, channels, metas, messages, consumed, problem
+
+
+def repair_bag(path, backup: bool = True) -> list:
+    """Make a bag readable after a crash: rewrite each MCAP file from its readable records
+    (torn tail dropped) with a fresh summary and footer, and rebuild metadata.yaml from
+    the messages actually present.  Topic QoS comes from the MCAP channel metadata.
+
+    ``backup``: keep each damaged original as ``<file>.orig``.  Returns one
+    :class:`RepairReport` per file; raises :class:`BagError` if nothing is readable.
+    """
+    from mcap.writer import CompressionType, Writer
+    path = Path(path)
+    if not path.is_dir():
+        raise BagError(path, "not a bag directory")
+    files = sorted(path.glob("*.mcap"), key=lambda p: (len(p.name), p.name))
+    if not files:
+        raise BagError(path, "contains no MCAP file")
+    compression = "zstd"
+    meta_path = path / "metadata.yaml"
+    custom = None
+    if meta_path.is_file():
+        try:
+            info = yaml.safe_load(meta_path.read_text())["rosbag2_bagfile_information"]
+            custom = info.get("custom_data")
+        except Exception:
+            pass
+    reports, stats, topics = [], [], {}
+    for f in files:
+        with open(f, "rb") as fh:
+            if fh.read(8) != MCAP_MAGIC:
+                raise BagError(f, "not an MCAP file (bad magic); cannot repair")
+        schemas, channels, metas, messages, consumed, problem = _salvage_file(f)
+        size = f.stat().st_size
+        intact = _has_footer(f) and not problem
+        if not intact:
+            tmp = f.with_name(f.name + ".repairing")
+            with open(tmp, "wb") as out:
+                w = Writer(out, compression={"none": CompressionType.NONE, "lz4": CompressionType.LZ4,
+                                             "zstd": CompressionType.ZSTD}[compression])
+                w.start(profile="ros2", library="marcha validation.repair")
+                sid_map, cid_map = {}, {}
+                for s in schemas.values():
+                    sid_map[s.id] = w.register_schema(s.name, s.encoding, s.data)
+                for c in channels.values():
+                    if c.schema_id in sid_map:
+                        cid_map[c.id] = w.register_channel(c.topic, c.message_encoding, sid_map[c.schema_id],
+                                                           dict(c.metadata))
+                for m in metas:
+                    w.add_metadata(m.name, dict(m.metadata))
+                for m in messages:
+                    if m.channel_id in cid_map:
+                        w.add_message(cid_map[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+                w.finish()
+                out.flush()
+                os.fsync(out.fileno())
+            if backup:
+                os.replace(f, f.with_name(f.name + ".orig"))
+            os.replace(tmp, f)
+        st = _FileStats(path=f.name)
+        for m in messages:
+            ch = channels.get(m.channel_id)
+            if ch is None or ch.schema_id not in schemas:
+                continue
+            st.count += 1
+            st.start_ns = m.log_time if st.start_ns is None else min(st.start_ns, m.log_time)
+            st.end_ns = m.log_time if st.end_ns is None else max(st.end_ns, m.log_time)
+            t = topics.get(ch.topic)
+            if t is None:
+                try:
+                    qos = yaml.safe_load(ch.metadata.get("offered_qos_profiles", "")) or []
+                except yaml.YAMLError:
+                    qos = []
+                t = topics[ch.topic] = TopicInfo(ch.topic, schemas[ch.schema_id].name, qos, 0,
+                                                 ch.metadata.get("topic_type_hash", ""))
+            t.message_count += 1
+        # channels without messages still belong in metadata (e.g. a silent sensor)
+        for ch in channels.values():
+            if ch.topic not in topics and ch.schema_id in schemas:
+                try:
+                    qos = yaml.safe_load(ch.metadata.get("offered_qos_profiles", "")) or []
+                except yaml.YAMLError:
+                    qos = []
+                topics[ch.topic] = TopicInfo(ch.topic, schemas[ch.schema_id].name, qos, 0,
+                                             ch.metadata.get("topic_type_hash", ""))
+        stats.append(st)
+        reports.append(RepairReport(str(f), st.count, st.end_ns, 0 if intact else size - consumed,
+                                    "" if intact else (problem or "no footer")))
+    if not any(s.count for s in stats) and not topics:
+        raise BagError(path, "no readable MCAP records; nothing to recover")
+    doc = build_metadata(stats, list(topics.values()), compression, custom)
+    _atomic_write(meta_path, _yaml_dump(doc))
+    return reports
+
+
+# --- decoding ----------------------------------------------------------------------------------
+
+def _cdr_string_end(data: bytes, offset: int) -> int:
+    n = int.from_bytes(data[offset:offset + 4], "little")
+    return offset + 4 + n
+
+
+def decode_messages(type_name: str, datas):
+    """Deserialize CDR payloads into rclpy message objects (the generic, slower path)."""
+    from rclpy.serialization import deserialize_message
+    cls = message_class(type_name)
+    return [deserialize_message(d, cls) for d in datas]
+
+
+@dataclass
+class ImuArrays:
+    """Decoded ``sensor_msgs/Imu`` samples of one topic, in bag order.
+
+    ``stamp_ns`` (N,) int64 header stamps; ``orientation_xyzw`` (N, 4);
+    ``gyro`` (N, 3) rad/s and ``accel`` (N, 3) m/s² in the sensor frame
+    (``angular_velocity``, ``linear_acceleration``); ``frame_id`` of the first message.
+    """
+    stamp_ns: np.ndarray
+    orientation_xyzw: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    frame_id: str = ""
+    gyro_cov: np.ndarray | None = None   # (N, 9) row-major, as on the wire
+    accel_cov: np.ndarray | None = None  # (N, 9)
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.stamp_ns * 1e-9
+
+
+def decode_imu(datas: list) -> ImuArrays:
+    """Vectorized decode of CDR ``sensor_msgs/Imu`` payloads (little-endian XCDR1).
+
+    Messages of equal length (one frame_id per topic, the normal case) are decoded as
+    one numpy block; others fall back to rclpy deserialization.  Bit-exact either way.
+    Raises ValueError for a payload that is not a little-endian Imu.
+    """
+    n = len(datas)
+    if n == 0:
+        z = np.zeros((0, 3))
+        return ImuArrays(np.zeros(0, np.int64), np.zeros((0, 4)), z, z.copy(), "", np.zeros((0, 9)),
+                         np.zeros((0, 9)))
+    first = datas[0]
+    if len(first) < 16 or first[:2] != b"\x00\x01":
+        raise ValueError("payload is not little-endian CDR")
+    str_end = _cdr_string_end(first, 4 + 8)  # offsets relative to the encapsulation header
+    frame_id = first[4 + 12:str_end - 1].decode(errors="replace") if str_end > 16 else ""
+    body = 4 + ((str_end - 4 + 7) // 8) * 8  # doubles align to 8 from the CDR origin
+    expected = body + 37 * 8
+    if all(len(d) == expected for d in datas):
+        buf = np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(n, expected)
+        sec = buf[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
+        nsec = buf[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
+        doubles = buf[:, body:].copy().view("<f8")
+        return ImuArrays(sec * 1_000_000_000 + nsec, doubles[:, 0:4].copy(), doubles[:, 13:16].copy(),
+                         doubles[:, 25:28].copy(), frame_id, doubles[:, 16:25].copy(), doubles[:, 28:37].copy())
+    msgs = decode_messages("sensor_msgs/msg/Imu", datas)
+    return ImuArrays(
+        np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in msgs], np.int64),
+        np.array([[m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w] for m in msgs]),
+        np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for m in msgs]),
+        np.array([[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z] for m in msgs]),
+        msgs[0].header.frame_id,
+        np.array([list(m.angular_velocity_covariance) for m in msgs], dtype=float).reshape(n, 9),
+        np.array([list(m.linear_acceleration_covariance) for m in msgs], dtype=float).reshape(n, 9))
+
+
+def header_stamp_ns(data: bytes) -> int:
+    """``header.stamp`` (ns) of any CDR message whose first field is a std_msgs/Header."""
+    sec = int.from_bytes(data[4:8], "little", signed=True)
+    nsec = int.from_bytes(data[8:12], "little")
+    return sec * 1_000_000_000 + nsec

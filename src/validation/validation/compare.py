@@ -1,0 +1,505 @@
+"""Compare estimated joint angles with a reference system: ``ros2 run validation compare``.
+
+``compare ESTIMATE REFERENCE --out DIR`` reads the estimate (a rosbag2 bag with the
+``joint_angles`` topic, or the project's angle CSV), reads the reference in any
+format of :mod:`validation.references`, finds the clock offset between the two
+(:mod:`validation.alignment`), resamples both to one rate over the overlapping span,
+computes the metrics of :mod:`validation.metrics` per joint, detects gait cycles
+(:mod:`validation.gait`) and writes figures, ``summary.md`` and ``metrics.json``
+(:mod:`validation.report`). Bad input ends with one line on stderr and exit code 2.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from imu_driver.contract import JOINT_NAMES, SEGMENTS, TOPIC_IMU, TOPIC_IMU_RAW, TOPIC_JOINT_ANGLES
+from validation import gait as gait_mod
+from validation.alignment import LagSearchError, estimate_lag, overlap_span, resample, uniform_grid
+from validation.metrics import agreement, rom_errors
+from validation.references import (FORMATS, AngleSeries, ReferenceFormatError, load_map_file, nan_spans,
+                                   parse_map_spec, read_angle_csv, read_reference, sanity_warnings)
+
+MIN_OVERLAP_S = 2.0        # shorter overlaps give no meaningful correlation or cycle
+MAX_COMMON_RATE_HZ = 200.0
+
+__all__ = ["CompareError", "run_compare", "format_summary_table", "load_estimate", "read_bag_angles", "main"]
+
+
+class CompareError(ValueError):
+    """The comparison cannot be made as asked; the message names the file, column or span."""
+
+
+# --- estimate ----------------------------------------------------------------------------
+
+def _segment_of_topic(topic: str, suffix: str):
+    parts = topic.strip("/").split("/")
+    seg = "/".join(parts[:-len(suffix.split("/"))]).split("/")[-1] if len(parts) > len(suffix.split("/")) else ""
+    return seg if seg in SEGMENTS and topic.strip("/").endswith(suffix) else None
+
+
+def _sorted_unique(t, x):
+    order = np.argsort(t, kind="stable")
+    t, x = t[order], x[order]
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    return t[keep], x[keep]
+
+
+def _gyro_topics(reader) -> dict:
+    """Topic → segment of the shank/foot IMU topics to use: ``imu/data_raw``, else ``imu/data``."""
+    found = {}
+    for name, info in reader.topics.items():
+        if info.type != "sensor_msgs/msg/Imu" or not info.message_count:
+            continue
+        for rank, suffix in ((0, TOPIC_IMU_RAW), (1, TOPIC_IMU)):
+            seg = _segment_of_topic(name, suffix)
+            if seg and seg.startswith(("shank", "foot")) and (seg not in found or rank < found[seg][0]):
+                found[seg] = (rank, name)
+    return {name: seg for seg, (_, name) in found.items()}
+
+
+def _decode_gyro(bag, payloads, topics, warnings) -> dict:
+    from validation.bagio import decode_imu
+    out = {}
+    for topic, seg in topics.items():
+        try:
+            imu = decode_imu(payloads[topic])
+        except Exception as exc:  # a malformed topic costs its gait events, not the comparison
+            warnings.append(f"{bag}: {topic} not decodable ({exc}); no gait events from it")
+            continue
+        out[seg] = _sorted_unique(imu.t, imu.gyro)
+    return out
+
+
+class _JointStateDecoder:
+    """rosbags' pure-Python CDR decoder (quiet on a corrupt record), or rclpy's when rosbags
+    is stricter than the rmw that wrote the bag (trailing padding); chosen on the first
+    record that either decodes, then kept."""
+
+    def __init__(self):
+        from rosbags.typesys import Stores, get_typestore
+        self._typestore = get_typestore(Stores.ROS2_JAZZY)
+        self._use = None
+
+    def _rosbags(self, data):
+        return self._typestore.deserialize_cdr(data, "sensor_msgs/msg/JointState")
+
+    @staticmethod
+    def _rclpy(data):
+        from validation.bagio import decode_messages
+        return decode_messages("sensor_msgs/msg/JointState", [data])[0]
+
+    def __call__(self, data: bytes):
+        """(message, None) or (None, reason)."""
+        order = [self._use] if self._use else [self._rosbags, self._rclpy]
+        reason = ""
+        for fn in order:
+            try:
+                msg = fn(data)
+            except Exception as exc:
+                reason = reason or f"{exc.__class__.__name__}: {exc}"
+                continue
+            self._use = fn
+            return msg, None
+        return None, reason
+
+
+def read_bag_angles(bag) -> AngleSeries:
+    """Joint angles (and shank/foot gyroscopes) from a rosbag2 MCAP bag (via :mod:`validation.bagio`).
+
+    ``joint_angles`` (sensor_msgs/JointState): header.stamp (s), positions (rad) by
+    name; NaN positions stay NaN (invalid). ``<segment>/imu/data_raw`` (or
+    ``imu/data`` when raw is absent) of shank and foot segments: angular velocity
+    (rad/s, sensor frame) kept in ``AngleSeries.gyro`` for gait events.
+    """
+    from validation.bagio import BagError, BagReader
+    decode = _JointStateDecoder()
+    bag = Path(bag)
+    warnings = []
+    try:
+        reader = BagReader(bag)
+        angle_topics = [n for n, ti in reader.topics.items()
+                        if n.strip("/") == TOPIC_JOINT_ANGLES and ti.type == "sensor_msgs/msg/JointState"]
+        if not angle_topics:
+            listed = ", ".join(f"{n} ({ti.type})" for n, ti in sorted(reader.topics.items())) or "none"
+            raise CompareError(f"{bag}: no '{TOPIC_JOINT_ANGLES}' topic of type sensor_msgs/msg/JointState "
+                               f"(topics: {listed})")
+        imu_topics = _gyro_topics(reader)
+        payloads = {n: [] for n in angle_topics + list(imu_topics)}
+        for m in reader.messages(topics=list(payloads)):
+            payloads[m.topic].append(m.data)
+    except BagError as exc:
+        raise CompareError(str(exc)) from None
+    stamps, rows, bad, first_error = [], [], 0, ""
+    total = sum(len(payloads[topic]) for topic in angle_topics)
+    for topic in angle_topics:
+        for data in payloads[topic]:
+            msg, error = decode(data)
+            if msg is None:  # a corrupt record: counted, not fatal
+                bad += 1
+                first_error = first_error or error
+                continue
+            stamps.append(msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
+            rows.append(dict(zip(list(msg.name), np.asarray(msg.position, dtype=float))))
+    if bad:
+        warnings.append(f"{bag}: {bad} of {total} '{TOPIC_JOINT_ANGLES}' messages could not be decoded "
+                        f"({first_error}) and were skipped")
+    if len(stamps) < 2:
+        why = f"; {bad} of {total} could not be decoded ({first_error})" if bad else f" (has {total})"
+        raise CompareError(f"{bag}: fewer than two decodable '{TOPIC_JOINT_ANGLES}' messages{why}")
+    names = [n for n in JOINT_NAMES if any(n in r for r in rows)]
+    unknown = sorted({n for r in rows for n in r} - set(JOINT_NAMES))
+    if unknown:
+        warnings.append(f"{bag}: ignored joint names not in the contract: {', '.join(unknown)}")
+    if not names:
+        raise CompareError(f"{bag}: '{TOPIC_JOINT_ANGLES}' carries no contract joint name")
+    t = np.asarray(stamps)
+    data = np.array([[r.get(n, math.nan) for n in names] for r in rows], dtype=float)
+    n_before = t.size
+    t, data = _sorted_unique(t, data)
+    if t.size < n_before:
+        warnings.append(f"{bag}: {n_before - t.size} '{TOPIC_JOINT_ANGLES}' message(s) with a repeated stamp "
+                        f"dropped")
+    series = AngleSeries(t=t, angles={n: data[:, i] for i, n in enumerate(names)}, source=str(bag), fmt="bag",
+                         columns={n: f"{TOPIC_JOINT_ANGLES}[{n}] [rad]" for n in names}, warnings=warnings)
+    series.gyro = _decode_gyro(bag, payloads, imu_topics, warnings)
+    series.warnings += sanity_warnings(series)
+    return series
+
+
+def read_bag_gyro(bag) -> dict:
+    """Shank and foot gyroscopes of any bag: segment → (t (K,) s, gyro (K, 3) rad/s).
+
+    ``<segment>/imu/data_raw`` preferred, ``imu/data`` when raw is absent.
+    """
+    from validation.bagio import BagError, BagReader
+    bag = Path(bag)
+    try:
+        reader = BagReader(bag)
+        topics = _gyro_topics(reader)
+        payloads = {n: [] for n in topics}
+        for m in reader.messages(topics=list(topics)):
+            payloads[m.topic].append(m.data)
+    except BagError as exc:
+        raise CompareError(str(exc)) from None
+    warnings = []
+    out = _decode_gyro(bag, payloads, topics, warnings)
+    if not out:
+        raise CompareError(f"{bag}: no decodable shank or foot imu/data_raw (or imu/data) topic for gait events"
+                           + (f" ({warnings[0]})" if warnings else ""))
+    return out
+
+
+def load_estimate(path) -> AngleSeries:
+    """The estimate: a bag directory / ``.mcap`` file, or the project's angle CSV."""
+    path = Path(path)
+    if not path.exists():
+        raise CompareError(f"{path}: no such file or directory")
+    if path.is_dir() or path.suffix.lower() in (".mcap", ".db3"):
+        return read_bag_angles(path)
+    try:
+        return read_angle_csv(path, fmt="angle_csv")
+    except ReferenceFormatError as exc:
+        raise CompareError(str(exc)) from None
+
+
+# --- the comparison ----------------------------------------------------------------------
+
+def _gyro_sources(estimate: AngleSeries, side: str, segments_gyro):
+    """Candidate (segment, t, gyro) for one side, in order of preference."""
+    if isinstance(segments_gyro, dict):
+        out = []
+        for seg, val in segments_gyro.items():
+            if seg.endswith(f"_{side}"):
+                t, g = val
+                out.append((seg, np.asarray(t, float), np.asarray(g, float)))
+        return out
+    names = list(segments_gyro) if segments_gyro else [f"shank_{side}", f"foot_{side}"]
+    return [(s, *estimate.gyro[s]) for s in names if s in estimate.gyro and s.endswith(f"_{side}")]
+
+
+def _gait_events(estimate, side, segments_gyro, grid, est_on_grid, span):
+    notes = []
+    for seg, t, g in _gyro_sources(estimate, side, segments_gyro):
+        inside = (t >= span[0] - 1.0) & (t <= span[1] + 1.0)
+        if inside.sum() < 50:
+            notes.append(f"{seg}: too few gyroscope samples in the compared span")
+            continue
+        try:
+            ev = gait_mod.initial_contacts_from_gyro(t[inside], g[inside], side, seg)
+        except ValueError as exc:
+            notes.append(f"{seg}: {exc}")
+            continue
+        if ev.strides:
+            ev.notes = notes + ev.notes
+            return ev
+        notes += [f"{seg}: {n}" for n in ev.notes] or [f"{seg}: no stride found"]
+    knee = est_on_grid.get(f"knee_flexion_{side}")
+    if knee is not None and np.isfinite(knee).sum() > 50:
+        ev = gait_mod.initial_contacts_from_knee(grid, knee, side)
+        ev.notes = notes + ev.notes
+        return ev
+    return gait_mod.GaitEvents(side=side, method="none", ic_s=np.zeros(0), strides=[],
+                               notes=notes + ["no shank/foot gyroscope and no knee angle: no gait cycles"])
+
+
+def _fmt_span(lo, hi):
+    return f"{lo:.2f}–{hi:.2f} s"
+
+
+def run_compare(estimate, reference, out_dir, *, reference_format: str = "auto", lag_s: float | None = None,
+                joints=None, segments_gyro=None, maps=None, max_lag_s: float | None = None,
+                rate_hz: float | None = None, time_col=None, time_scale: float = 1.0,
+                lag_joints=None, gyro_bag=None, figures: bool = True) -> dict:
+    """Compare an estimate with a reference and write the outputs into ``out_dir``.
+
+    ``estimate``: bag directory / ``.mcap`` (``joint_angles``, rad) or angle CSV;
+    ``reference``: a file in one of :data:`validation.references.FORMATS`
+    (``reference_format='auto'`` guesses); ``lag_s``: the clock offset (s, see
+    :mod:`validation.alignment`) instead of searching it; ``max_lag_s`` bounds the
+    search to ``|lag| ≤ max_lag_s``; ``lag_joints``: joints the search uses
+    (default knee and hip flexion, else all compared); ``joints``: contract names
+    to compare (default: all both provide); ``segments_gyro``: segment names whose gyroscope
+    in the bag gives the gait events, or a dict ``segment → (t (K,) s, gyro (K,3)
+    rad/s)`` for a CSV estimate; ``gyro_bag``: a bag whose shank/foot IMU topics give
+    the gait events (e.g. the raw bag a CSV estimate was computed from); ``maps``: ColumnMaps or ``--map`` strings for the
+    reference; ``rate_hz``: the common rate (default the lower of the two).
+
+    Returns the summary dict (also ``metrics.json``): ``joints[name]`` holds the
+    raw metrics (``r``, ``rmse_deg``, ``mae_deg``, ``bias_deg``, ``loa_low_deg``,
+    ``loa_high_deg``), the same after offset removal under ``offset_removed``,
+    ``n`` and ``lag_s``, plus per-stride ROM and cycle curves. Raises
+    :class:`CompareError` / ``ReferenceFormatError`` on bad input.
+    """
+    from validation import report
+
+    maps = [parse_map_spec(m) if isinstance(m, str) else m for m in (maps or [])]
+    est = load_estimate(estimate)
+    if gyro_bag is not None:
+        est.gyro.update(read_bag_gyro(gyro_bag))
+    ref = read_reference(reference, reference_format, maps, time_col=time_col, time_scale=time_scale)
+    warnings = list(est.warnings) + list(ref.warnings)
+    partial_reasons = []
+
+    if joints:
+        joints = list(joints)
+        for j in joints:
+            if j not in JOINT_NAMES:
+                raise CompareError(f"unknown joint {j!r}; expected one of {', '.join(JOINT_NAMES)}")
+            if j not in est.angles:
+                raise CompareError(f"{est.source}: no {j} in the estimate (has {', '.join(est.angles)})")
+            if j not in ref.angles:
+                raise CompareError(f"{ref.source}: no {j} in the reference (has {', '.join(ref.angles)})")
+    else:
+        joints = [j for j in JOINT_NAMES if j in est.angles and j in ref.angles]
+        if not joints:
+            raise CompareError(f"no joint in common: estimate {est.source} has {', '.join(est.angles)}; "
+                               f"reference {ref.source} has {', '.join(ref.angles)}")
+    for j in list(joints):
+        for s, name in ((est, "estimate"), (ref, "reference")):
+            if not np.isfinite(s.angles[j]).any():
+                warnings.append(f"{s.source}: {j} has no valid sample in the {name}; not compared")
+                partial_reasons.append(f"{j}: no valid {name} sample")
+                joints.remove(j)
+                break
+    if not joints:
+        raise CompareError("no joint has valid samples in both recordings")
+
+    rate = rate_hz or min(est.rate_hz, ref.rate_hz, MAX_COMMON_RATE_HZ)
+
+    # Clock offset, from the knee and hip flexion by default: the largest, most repeatable
+    # excursions of gait and the best measured by IMU and optical systems alike.
+    if lag_joints:
+        lag_joints = [j for j in lag_joints if j in joints]
+        if not lag_joints:
+            raise CompareError("none of the lag joints is compared; pick them among " + ", ".join(joints))
+    else:
+        lag_joints = [j for j in joints if j.startswith(("knee_flexion", "hip_flexion"))] or list(joints)
+    if lag_s is None:
+        est_mat = np.column_stack([est.angles[j] for j in lag_joints])
+        ref_mat = np.column_stack([ref.angles[j] for j in lag_joints])
+        try:
+            lag_res = estimate_lag(est.t, est_mat, ref.t, ref_mat, rate_hz=min(rate, 100.0),
+                                   max_lag_s=max_lag_s, joints=lag_joints)
+        except LagSearchError as exc:
+            raise CompareError(f"lag search between {est.source} and {ref.source}: {exc}") from None
+        if not lag_res.clear:
+            raise CompareError(f"lag search between {est.source} and {ref.source}: {lag_res.message}")
+        lag = lag_res.lag_s
+        lag_info = dict(lag_res.as_dict(), source="cross-correlation")
+    else:
+        lag, lag_res = float(lag_s), None
+        lag_info = {"lag_s": lag, "source": "given", "message": f"lag {lag:.3f} s given, not searched"}
+
+    span = overlap_span(est.t, ref.t, lag)
+    if span is None or span[1] - span[0] < MIN_OVERLAP_S:
+        raise CompareError(f"no time overlap of at least {MIN_OVERLAP_S:g} s: estimate {est.source} spans "
+                           f"{_fmt_span(est.t[0], est.t[-1])}, reference {ref.source} spans "
+                           f"{_fmt_span(ref.t[0] + lag, ref.t[-1] + lag)} on the estimate's clock "
+                           f"(lag {lag:.3f} s)")
+    grid = uniform_grid(span[0], span[1], rate)
+    gap_e = max(2.5 / est.rate_hz, 1.5 / rate)
+    gap_r = max(2.5 / ref.rate_hz, 1.5 / rate)
+    est_g = {j: resample(est.t, est.angles[j], grid, gap_e) for j in joints}
+    ref_g = {j: resample(ref.t + lag, ref.angles[j], grid, gap_r) for j in joints}
+
+    summary = {
+        "estimate": str(est.source), "estimate_format": est.fmt,
+        "reference": str(ref.source), "reference_format": ref.fmt,
+        "rate_hz": rate, "overlap_s": [float(span[0]), float(span[1])],
+        "duration_s": float(span[1] - span[0]), "lag": lag_info, "joints": {}, "gait": {},
+        "difference": "estimate − reference",
+        "offset_removed_means": "a constant (the mean difference) subtracted from the estimate before the metric",
+    }
+    # Reference gaps, on the reference's own clock (that is how its user finds them).
+    in_ref = (ref.t + lag >= span[0]) & (ref.t + lag <= span[1])
+    for j in joints:
+        gaps = nan_spans(ref.t[in_ref], ref.angles[j][in_ref])
+        if gaps:
+            total = sum(n for *_, n in gaps)
+            shown = "; ".join(f"{a:.2f}–{b:.2f} s ({n} samples)" for a, b, n in gaps[:5])
+            more = f" and {len(gaps) - 5} more" if len(gaps) > 5 else ""
+            warnings.append(f"{ref.source}: {ref.columns.get(j, j)} missing {total} samples in the compared span "
+                            f"(reference clock): {shown}{more}; those instants are excluded")
+            partial_reasons.append(f"{j}: reference gaps excluded ({total} samples)")
+
+    sides = sorted({j[-1] for j in joints}, key="rl".index)
+    events = {}
+    for side in sides:
+        ev = _gait_events(est, side, segments_gyro, grid, est_g, span)
+        ev.strides = [(a, b) for a, b in ev.strides if a >= span[0] and b <= span[1]]
+        ev.ic_s = ev.ic_s[(ev.ic_s >= span[0]) & (ev.ic_s <= span[1])]
+        events[side] = ev
+        summary["gait"][side] = ev.as_dict()
+        if not ev.strides:
+            warnings.append(f"side {side}: no gait cycle found ({'; '.join(ev.notes) or ev.method}); "
+                            f"no ROM per stride or cycle curves")
+
+    plot = {"grid": grid, "estimate": est_g, "reference": ref_g, "cycles": {}, "lag": lag_res}
+    for j in joints:
+        m = agreement(est_g[j], ref_g[j])
+        n_grid = int(np.isfinite(ref_g[j]).sum())
+        entry = {"n": m["n"], "lag_s": lag, **m["raw"], "raw": m["raw"], "offset_removed": m["offset_removed"],
+                 "offset_deg": m["offset_deg"], "estimate_column": est.columns.get(j, j),
+                 "reference_column": ref.columns.get(j, j),
+                 "valid_fraction": m["n"] / grid.size, "estimate_invalid_samples": int(n_grid - m["n"])}
+        if m["n"] < 3:
+            warnings.append(f"{j}: only {m['n']} valid pairs; metrics undefined")
+            partial_reasons.append(f"{j}: fewer than 3 valid pairs")
+        elif not np.isfinite(m["raw"]["r"]):
+            warnings.append(f"{j}: one signal is constant over the compared span; r is undefined")
+        elif m["raw"]["r"] < -0.5:
+            warnings.append(f"{j}: estimate and reference are anti-correlated (r = {m['raw']['r']:.2f}): "
+                            f"probably opposite sign conventions ({ref.columns.get(j, j)}); not flipped — "
+                            f"map the reference with sign -1 if that is so")
+        ev = events[j[-1]]
+        if ev.strides:
+            idx = gait_mod.cycle_index_ranges(grid, ev.strides)
+            entry["rom"] = rom_errors(est_g[j], ref_g[j], idx)
+            ce = gait_mod.normalise_cycles(grid, np.degrees(est_g[j]), ev.strides)
+            cr = gait_mod.normalise_cycles(grid, np.degrees(ref_g[j]), ev.strides)
+            both = np.all(np.isfinite(ce), axis=1) & np.all(np.isfinite(cr), axis=1)
+            entry["cycles"] = {"n_cycles": int(both.sum()), "gait_event_method": ev.method,
+                               "percent": list(range(101))}
+            if both.any():
+                for key, arr in (("estimate", ce[both]), ("reference", cr[both])):
+                    entry["cycles"][f"{key}_mean_deg"] = arr.mean(axis=0).tolist()
+                    entry["cycles"][f"{key}_sd_deg"] = (arr.std(axis=0, ddof=1) if arr.shape[0] > 1
+                                                        else np.full(101, math.nan)).tolist()
+                plot["cycles"][j] = (ce[both], cr[both])
+        summary["joints"][j] = entry
+
+    summary["warnings"] = warnings
+    summary["partial"] = bool(partial_reasons)
+    summary["partial_reasons"] = partial_reasons
+    report.write_compare_outputs(out_dir, summary, plot, figures=figures)
+    return summary
+
+
+def _f(x, fmt="{:.2f}"):
+    return "—" if x is None or not np.isfinite(x) else fmt.format(x)
+
+
+def format_summary_table(summary: dict) -> str:
+    """Per-joint console table: joint, r, RMSE °, bias °, 95 % LoA ° (raw), offset-removed RMSE."""
+    head = f"{'joint':<22} {'r':>6} {'RMSE °':>8} {'bias °':>8} {'95% LoA °':>17} {'RMSE−off °':>11} {'n':>7}"
+    lines = [head, "-" * len(head)]
+    for j, e in summary["joints"].items():
+        loa = f"[{_f(e['loa_low_deg'], '{:.1f}')}, {_f(e['loa_high_deg'], '{:.1f}')}]"
+        lines.append(f"{j:<22} {_f(e['r'], '{:.3f}'):>6} {_f(e['rmse_deg']):>8} {_f(e['bias_deg']):>8} "
+                     f"{loa:>17} {_f(e['offset_removed']['rmse_deg']):>11} {e['n']:>7}")
+    lag = summary["lag"]
+    lines.append(f"lag {lag['lag_s']:.3f} s ({lag['source']}); {summary['duration_s']:.1f} s compared at "
+                 f"{summary['rate_hz']:.0f} Hz" + ("; PARTIAL: " + "; ".join(summary["partial_reasons"])
+                                                   if summary.get("partial") else ""))
+    return "\n".join(lines)
+
+
+# --- CLI ---------------------------------------------------------------------------------
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser(prog="compare") -> argparse.ArgumentParser:
+    p = _Parser(prog=prog, description="Compare estimated joint angles with a reference system.")
+    p.add_argument("estimate", help="bag directory / .mcap with joint_angles, or an angle CSV (stamp + joints, rad)")
+    p.add_argument("reference", help="reference file (Vicon Nexus CSV, C3D, Tech MCS CSV, ground-truth CSV, CSV)")
+    p.add_argument("--out", required=True, help="output directory (created)")
+    p.add_argument("--format", default="auto", choices=("auto",) + FORMATS, help="reference format")
+    p.add_argument("--lag", type=float, default=None, help="clock offset in s (reference t + lag = estimate t); "
+                                                           "skips the search")
+    p.add_argument("--max-lag", type=float, default=None, help="search only |lag| <= this (s)")
+    p.add_argument("--map", action="append", default=[], metavar="JOINT=COLUMN[:UNIT[:SIGN]]",
+                   help="reference column mapping, repeatable (knee_flexion_r=RKneeFlex:deg:-1)")
+    p.add_argument("--map-file", default=None, help="YAML mapping file (time and joints)")
+    p.add_argument("--joints", default=None, help="comma-separated contract joint names to compare")
+    p.add_argument("--lag-joints", default=None, help="comma-separated joints the lag search uses "
+                                                      "(default: knee and hip flexion)")
+    p.add_argument("--gait-segment", action="append", default=None,
+                   help="segment whose gyroscope gives gait events (default shank_<side>, then foot_<side>)")
+    p.add_argument("--gyro-bag", default=None, help="bag with <segment>/imu/data_raw for gait events "
+                                                    "(when the estimate is a CSV)")
+    p.add_argument("--rate", type=float, default=None, help="common rate in Hz (default: the lower of the two)")
+    p.add_argument("--no-figures", action="store_true", help="write summary.md and metrics.json only")
+    return p
+
+
+def main(args=None) -> int:
+    try:
+        ns = build_parser().parse_args(args)
+    except SystemExit as exc:  # usage error (one line, already printed) or --help
+        return int(exc.code or 0)
+    try:
+        maps = [parse_map_spec(s) for s in ns.map]
+        time_col, time_scale = None, 1.0
+        if ns.map_file:
+            file_maps, time_col, time_scale = load_map_file(ns.map_file)
+            maps = file_maps + maps
+        if ns.rate is not None and not ns.rate > 0:
+            raise CompareError(f"--rate {ns.rate:g}: must be positive")
+        if ns.max_lag is not None and not ns.max_lag > 0:
+            raise CompareError(f"--max-lag {ns.max_lag:g}: must be positive")
+        summary = run_compare(ns.estimate, ns.reference, ns.out, reference_format=ns.format, lag_s=ns.lag,
+                              joints=ns.joints.split(",") if ns.joints else None,
+                              segments_gyro=ns.gait_segment, maps=maps, max_lag_s=ns.max_lag, rate_hz=ns.rate,
+                              time_col=time_col, time_scale=time_scale, figures=not ns.no_figures,
+                              lag_joints=ns.lag_joints.split(",") if ns.lag_joints else None,
+                              gyro_bag=ns.gyro_bag)
+    except (CompareError, ReferenceFormatError) as exc:
+        print(f"compare: error: {exc}", file=sys.stderr)
+        return 2
+    print(format_summary_table(summary))
+    for w in summary["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"wrote {Path(ns.out) / 'summary.md'} and metrics.json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

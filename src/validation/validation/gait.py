@@ -1,0 +1,283 @@
+"""Gait events and cycle normalisation (numpy/scipy, no rclpy).
+
+Initial contact (IC) from a shank (or foot) gyroscope, after Aminian et al. (2002,
+J Biomech 35:689) and Salarian et al. (2004, IEEE TBME 51:1434):
+
+1. The sagittal angular velocity ω(t) is the gyroscope's projection on its
+   principal axis (PCA over the recording: in walking the shank and foot rotate
+   mostly about the medio-lateral axis), so no mounting calibration is needed. Its
+   sign is chosen so that swing is positive: the sign whose excursions beyond
+   1 rad/s have the larger area (swing is the broadest fast lobe of the stride,
+   ≈ 300–450 °/s at the shank; the foot's push-off peak is higher but shorter).
+2. Mid-swing: peaks of ω low-passed at 3 Hz above 1 rad/s and above 40 % of the
+   median candidate height, at least 0.5 s apart.
+3. IC: the first local minimum of ω (low-passed at 30 Hz only: more smoothing
+   moves it late, into loading response) after each mid-swing peak that is negative (the "negative peak after swing": heel strike stops the
+   forward rotation), searched up to 45 % of the median stride after the peak.
+4. Strides are consecutive ICs; a stride shorter than 0.4 s, longer than 3 s or
+   outside 0.7–1.4 × the median stride is rejected and counted.
+
+Fallback without a gyroscope (an angle CSV estimate): IC ≈ the knee's extension
+minimum after its swing flexion peak (the knee is near full extension just before
+heel strike, Perry & Burnfield 2010); labelled as such in every output.
+
+Normative sagittal curves (``normative_curve``): a Fourier series (8 harmonics)
+fitted to key values of the healthy adult mean curves in Perry & Burnfield, *Gait
+Analysis: Normal and Pathological Function*, 2nd ed. (2010) and Winter, *Biomechanics
+and Motor Control of Human Movement*, 4th ed. (2009) — the shapes of the thesis's
+Figure 3.12 (Hamill 2015). The key values are approximate (±5°) readings, good as
+a shape guide, not as a normative database.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.signal import butter, find_peaks, sosfiltfilt
+
+from validation.alignment import resample
+
+__all__ = ["GaitEvents", "sagittal_rate", "initial_contacts_from_gyro", "initial_contacts_from_knee",
+           "strides", "normalise_cycles", "cycle_index_ranges", "normative_curve", "NORMATIVE_SOURCE"]
+
+MIN_SWING_RATE = 1.0      # rad/s (57 °/s): a mid-swing peak is faster than this
+# The heel-strike transient has content up to ~30 Hz; more smoothing moves the
+# detected minimum late, into loading response.
+IC_CUTOFF_HZ = 30.0
+MIN_STRIDE_S, MAX_STRIDE_S = 0.4, 3.0
+NORMATIVE_SOURCE = ("Perry & Burnfield 2010; Winter 2009 (approximate key values, Fourier fit, "
+                    "the shapes of the thesis's Fig. 3.12 after Hamill 2015)")
+
+
+@dataclass
+class GaitEvents:
+    """Initial contacts of one side and the strides between them. Times in s."""
+
+    side: str
+    method: str                       # 'gyro:<segment>' or 'knee-angle'
+    ic_s: np.ndarray                  # (K,) initial contact instants
+    strides: list                     # accepted (start_s, end_s)
+    rejected: int = 0                 # strides rejected by the duration rules
+    missed_ic: int = 0                # swing peaks without a negative peak after them
+    notes: list = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        durations = [b - a for a, b in self.strides]
+        return {"side": self.side, "method": self.method, "n_ic": int(len(self.ic_s)),
+                "n_strides": len(self.strides), "rejected_strides": self.rejected,
+                "missed_ic": self.missed_ic,
+                "stride_mean_s": float(np.mean(durations)) if durations else math.nan,
+                "stride_sd_s": float(np.std(durations, ddof=1)) if len(durations) > 1 else math.nan,
+                "ic_s": [float(x) for x in self.ic_s], "notes": list(self.notes)}
+
+
+def _lowpass(x, rate_hz, cutoff_hz):
+    if cutoff_hz >= 0.45 * rate_hz or x.size < 30:
+        return x.copy()
+    sos = butter(2, cutoff_hz / (0.5 * rate_hz), output="sos")
+    return sosfiltfilt(sos, x)
+
+
+def _uniform(t, x, rate_hz):
+    """Put a possibly irregular series on a uniform grid, NaN → linear fill (for filtering)."""
+    grid = t[0] + np.arange(int(math.floor((t[-1] - t[0]) * rate_hz)) + 1) / rate_hz
+    y = resample(t, x, grid, max_gap_s=0.25)
+    ok = np.isfinite(y)
+    if ok.sum() < 2:
+        return grid, np.zeros_like(grid), ok
+    y = np.interp(grid, grid[ok], y[ok])
+    return grid, y, ok
+
+
+def sagittal_rate(gyro) -> tuple:
+    """Sagittal angular velocity (rad/s) of a shank/foot gyroscope ``(N, 3)`` rad/s.
+
+    Returns ``(omega (N,), axis (3,))``: the projection on the principal axis,
+    signed so that the large mid-swing peaks are positive. NaN rows are ignored
+    in the axis fit and stay NaN.
+    """
+    g = np.asarray(gyro, dtype=float)
+    ok = np.all(np.isfinite(g), axis=1)
+    if ok.sum() < 10:
+        raise ValueError("fewer than 10 valid gyroscope samples")
+    _, _, vt = np.linalg.svd(g[ok], full_matrices=False)   # uncentred: the rotation axis, not a variance axis
+    axis = vt[0]
+    omega = g @ axis
+    # Swing is the broadest fast lobe of the stride (at the foot the push-off peak can be
+    # higher but is shorter): the sign with the larger area beyond MIN_SWING_RATE is swing.
+    w = omega[ok]
+    pos = np.clip(w - MIN_SWING_RATE, 0, None).sum()
+    neg = np.clip(-w - MIN_SWING_RATE, 0, None).sum()
+    if neg > pos:
+        axis, omega = -axis, -omega
+    return omega, axis
+
+
+def initial_contacts_from_gyro(t, gyro, side: str, segment: str = "") -> GaitEvents:
+    """Initial contacts (s) from a shank or foot gyroscope; see the module docstring."""
+    t = np.asarray(t, dtype=float)
+    omega, _ = sagittal_rate(gyro)
+    rate = float(1.0 / np.median(np.diff(t)))
+    grid, w, _ = _uniform(t, omega, rate)
+    slow = _lowpass(w, rate, 3.0)
+    fast = _lowpass(w, rate, IC_CUTOFF_HZ)
+    peaks, props = find_peaks(slow, height=MIN_SWING_RATE, distance=max(1, int(0.5 * rate)))
+    events = GaitEvents(side=side, method=f"gyro:{segment}" if segment else "gyro", ic_s=np.zeros(0), strides=[])
+    if peaks.size:
+        keep = props["peak_heights"] >= 0.4 * np.median(props["peak_heights"])
+        peaks = peaks[keep]
+    if peaks.size < 2:
+        events.notes.append(f"{peaks.size} mid-swing peak(s) above {MIN_SWING_RATE} rad/s: no stride found")
+        return events
+    period = float(np.median(np.diff(peaks))) / rate
+    window = max(2, int(0.45 * period * rate))
+    ics = []
+    for p in peaks:
+        seg = fast[p:min(p + window, fast.size)]
+        if seg.size < 3:
+            events.missed_ic += 1
+            continue
+        # First local minimum below zero; else the window's minimum when negative.
+        d = np.diff(seg)
+        mins = np.flatnonzero((d[:-1] < 0) & (d[1:] >= 0)) + 1
+        mins = mins[seg[mins] < 0]
+        if mins.size:
+            k = int(mins[0])
+        elif seg.min() < 0:
+            k = int(np.argmin(seg))
+        else:
+            events.missed_ic += 1
+            continue
+        ics.append(grid[p + k])
+    events.ic_s = np.asarray(ics)
+    events.strides, events.rejected = strides(events.ic_s)
+    return events
+
+
+def initial_contacts_from_knee(t, knee_rad, side: str) -> GaitEvents:
+    """Fallback ICs (s) from the knee flexion angle (rad): the extension minimum after swing."""
+    t = np.asarray(t, dtype=float)
+    rate = float(1.0 / np.median(np.diff(t)))
+    grid, k, _ = _uniform(t, np.asarray(knee_rad, dtype=float), rate)
+    k = _lowpass(k, rate, 6.0)
+    events = GaitEvents(side=side, method="knee-angle", ic_s=np.zeros(0), strides=[],
+                        notes=["no gyroscope: initial contact approximated by the knee's extension minimum "
+                               "after swing"])
+    span = np.percentile(k, 99) - np.percentile(k, 1)
+    peaks, _ = find_peaks(k, prominence=max(math.radians(15), 0.5 * span), distance=max(1, int(0.5 * rate)))
+    if peaks.size < 2:
+        events.notes.append("fewer than two knee swing peaks: no stride found")
+        return events
+    period = float(np.median(np.diff(peaks))) / rate
+    window = max(2, int(0.5 * period * rate))
+    ics = []
+    for p in peaks:
+        seg = k[p:min(p + window, k.size)]
+        d = np.diff(seg)
+        mins = np.flatnonzero((d[:-1] < 0) & (d[1:] >= 0)) + 1
+        if mins.size:
+            ics.append(grid[p + int(mins[0])])
+        else:
+            events.missed_ic += 1
+    events.ic_s = np.asarray(ics)
+    events.strides, events.rejected = strides(events.ic_s)
+    return events
+
+
+def strides(ic_s) -> tuple:
+    """Accepted strides ``[(start_s, end_s), ...]`` between consecutive ICs, and the rejected count."""
+    ic = np.sort(np.asarray(ic_s, dtype=float))
+    if ic.size < 2:
+        return [], 0
+    dur = np.diff(ic)
+    plausible = (dur >= MIN_STRIDE_S) & (dur <= MAX_STRIDE_S)
+    if not plausible.any():
+        return [], int(dur.size)
+    med = float(np.median(dur[plausible]))
+    ok = plausible & (dur >= 0.7 * med) & (dur <= 1.4 * med)
+    return [(float(ic[i]), float(ic[i + 1])) for i in np.flatnonzero(ok)], int((~ok).sum())
+
+
+def normalise_cycles(t, x, stride_list, n_points: int = 101) -> np.ndarray:
+    """Time-normalise ``x(t)`` to 0–100 % of each stride: ``(K, n_points)``.
+
+    A stride whose samples include a NaN or a gap gives a row of NaN (kept so rows
+    match ``stride_list``; means use the complete rows only).
+    """
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    gap = 2.5 * float(np.median(np.diff(t)))
+    out = np.full((len(stride_list), n_points), np.nan)
+    pct = np.linspace(0.0, 1.0, n_points)
+    for k, (a, b) in enumerate(stride_list):
+        row = resample(t, x, a + pct * (b - a), gap)
+        inside = x[(t >= a) & (t <= b)]
+        if np.all(np.isfinite(row)) and np.all(np.isfinite(inside)):
+            out[k] = row
+    return out
+
+
+def cycle_index_ranges(t, stride_list) -> list:
+    """Strides as index ranges ``(i0, i1)`` (end exclusive) of the uniform time array ``t``."""
+    t = np.asarray(t, dtype=float)
+    out = []
+    for a, b in stride_list:
+        i0 = int(np.searchsorted(t, a, side="left"))
+        i1 = int(np.searchsorted(t, b, side="right"))
+        if i1 - i0 >= 2:
+            out.append((i0, i1))
+    return out
+
+
+# --- normative sagittal curves ---------------------------------------------------------------
+
+# (percent of the gait cycle, degrees) key values of healthy adult mean curves at
+# self-selected speed; flexion / dorsiflexion positive; 0 % = initial contact.
+_NORMATIVE_KEYS = {
+    "hip_flexion": [(0, 30), (10, 27), (20, 19), (30, 10), (40, 2), (50, -8), (55, -10), (60, -6), (65, 2),
+                    (70, 12), (75, 21), (80, 28), (85, 32), (90, 33), (95, 31)],
+    "knee_flexion": [(0, 5), (5, 12), (10, 17), (15, 19), (20, 17), (25, 13), (30, 9), (35, 6), (40, 5),
+                     (45, 6), (50, 10), (55, 18), (60, 32), (65, 48), (70, 58), (73, 60), (75, 59), (80, 51),
+                     (85, 37), (90, 21), (95, 8)],
+    "ankle_dorsiflexion": [(0, 0), (5, -5), (10, -3), (15, 1), (20, 4), (25, 6), (30, 8), (35, 9), (40, 10),
+                           (45, 10), (50, 6), (55, -2), (60, -14), (62, -17), (65, -14), (70, -6), (75, -1),
+                           (80, 1), (85, 1), (90, 1), (95, 0)],
+}
+_HARMONICS = 8
+
+
+def _fourier_coefficients(keys):
+    from scipy.interpolate import CubicSpline
+    pct = np.array([k for k, _ in keys] + [100.0])
+    val = np.array([v for _, v in keys] + [keys[0][1]], dtype=float)
+    dense_p = np.linspace(0, 100, 400, endpoint=False)
+    dense = CubicSpline(pct, val, bc_type="periodic")(dense_p)
+    phase = 2 * np.pi * dense_p / 100.0
+    cols = [np.ones_like(phase)]
+    for h in range(1, _HARMONICS + 1):
+        cols += [np.cos(h * phase), np.sin(h * phase)]
+    coef, *_ = np.linalg.lstsq(np.column_stack(cols), dense, rcond=None)
+    return coef
+
+
+_NORMATIVE_COEF = {name: _fourier_coefficients(keys) for name, keys in _NORMATIVE_KEYS.items()}
+
+
+def normative_curve(joint: str, percent=None):
+    """Normative mean sagittal angle (deg) at ``percent`` (0–100) of the gait cycle.
+
+    ``joint``: a contract name or its side-less stem (``knee_flexion_r`` or
+    ``knee_flexion``). Returns ``(percent, degrees)`` or None for a joint without a
+    normative curve (adduction, rotation).
+    """
+    stem = joint[:-2] if joint.endswith(("_r", "_l")) else joint
+    coef = _NORMATIVE_COEF.get(stem)
+    if coef is None:
+        return None
+    p = np.linspace(0, 100, 101) if percent is None else np.asarray(percent, dtype=float)
+    phase = 2 * np.pi * p / 100.0
+    y = np.full(p.shape, coef[0])
+    for h in range(1, _HARMONICS + 1):
+        y = y + coef[2 * h - 1] * np.cos(h * phase) + coef[2 * h] * np.sin(h * phase)
+    return p, y

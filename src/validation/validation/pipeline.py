@@ -1,0 +1,914 @@
+"""The offline pipeline: raw IMU samples of a bag → calibration → orientations → joint angles.
+
+It chains the same cores the live nodes call, in the order the nodes call them, so a
+reprocessed bag reproduces the live graph:
+
+* ``calibration.anatomical`` (``scan_protocol``/``calibrate``), on the calibration
+  node's common time base (the first segment's stamps over the span every segment
+  covers, the others interpolated), scanned every ``detection_period_s`` of sample time
+  as the node's timer does, or on explicit windows;
+* per segment ``ekf_fusion.filter.OrientationEkf.update`` on every raw sample (``t`` =
+  ``stamp_ns·1e-9``, as the EKF node), ``ekf_fusion.segment_frame.OrientationHistory``
+  and ``SegmentFrame`` resolved at the first sample after the calibration arrived;
+* ``joint_angles.core.JointAngleEstimator.update_wxyz`` on instants paired by stamp
+  with the joint-angle node's rule, the node's ``max_uncertainty_deg`` NaN rule after it.
+
+Inputs are ``<segment>/imu/data_raw`` (sensor_msgs/Imu, sensor frame, rad/s, m/s²) and,
+with ``use_recorded_calibration``, the recorded ``<segment>/calibration``
+(geometry_msgs/TransformStamped ``q_segment_sensor``, stamped at the reference instant).
+Outputs: ``<segment>/calibration``, ``<segment>/imu/data`` (orientation of the segment
+in ``world``), ``joint_angles`` (sensor_msgs/JointState, rad), written by
+:func:`run_pipeline` into a new bag next to a copy of the raw input topics.
+
+Windows given by the user are seconds from the first ``imu/data_raw`` sample.
+Every problem with the input raises :class:`PipelineError` (one line naming the bag).
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from imu_driver import contract
+from validation.bagio import (SESSION_INFO_TOPIC, SESSION_METADATA_NAME, BagError, BagReader, BagWriter,
+                              decode_imu, decode_messages, qos_dict)
+
+IMU_TYPE = "sensor_msgs/msg/Imu"
+CALIBRATION_TYPE = "geometry_msgs/msg/TransformStamped"
+JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
+
+
+class PipelineError(Exception):
+    """Bad input for the pipeline: ``str()`` is one line naming the file and the problem."""
+
+
+# --- configuration ----------------------------------------------------------------------------
+
+@dataclass
+class PipelineConfig:
+    """What the nodes take as parameters, plus the offline choices.
+
+    ``segments``: worn segments (None: every contract segment with ``imu/data_raw`` in
+    the bag, contract order). ``ekf``: seg → dict of EKF node parameters (``"*"`` for
+    all). ``windows``: phase name → (start_s, end_s) from the first raw sample; key
+    ``"functional"`` for the one functional phase when only one is needed.
+    """
+    segments: tuple | None = None
+    ekf: dict = field(default_factory=dict)
+    history_s: float = 120.0
+    calibration: dict = field(default_factory=dict)   # calibration_node parameters
+    detection_period_s: float = 0.5
+    max_buffer_s: float = 300.0
+    joint: dict = field(default_factory=dict)         # joint_angle_node parameters
+    windows: dict = field(default_factory=dict)
+    use_recorded_calibration: bool = False
+    sensor_calibration_dir: str | None = None
+    jobs: int = 1
+    copy_raw: bool = True
+
+
+def _node_params(doc: dict, node: str, namespace: str = "") -> dict:
+    """Merge the ROS 2 parameter-file sections that apply to ``/<namespace>/<node>``."""
+    full = f"/{namespace}/{node}".replace("//", "/")
+    keys = ["/**", f"/**/{node}", node, f"/{node}", full.lstrip("/"), full]
+    out = {}
+    for k in keys:
+        sec = doc.get(k)
+        if isinstance(sec, dict) and isinstance(sec.get("ros__parameters"), dict):
+            out.update(sec["ros__parameters"])
+    return out
+
+
+def load_parameters_file(path, config: PipelineConfig | None = None) -> PipelineConfig:
+    """Fill a :class:`PipelineConfig` from a ROS 2 parameters YAML as the nodes take it
+    (sections ``ekf_node`` / ``/<seg>/ekf_node``, ``calibration_node``, ``joint_angle_node``,
+    ``/**``).  Raises PipelineError for an unreadable file or an unknown parameter."""
+    config = config or PipelineConfig()
+    try:
+        doc = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise PipelineError(f"{path}: cannot read parameters file ({type(exc).__name__}: {exc})") from None
+    if not isinstance(doc, dict):
+        raise PipelineError(f"{path}: not a ROS 2 parameters file (top level is not a mapping)")
+    from ekf_fusion.ekf_node import _FILTER_PARAMETERS
+    ekf_known = set(_FILTER_PARAMETERS) | {"rest_bias_update", "history_s", "segment", "silence_timeout_s",
+                                           "diagnostics_period_s", "use_sim_time"}
+    for seg in contract.SEGMENTS:
+        p = _node_params(doc, "ekf_node", seg)
+        unknown = set(p) - ekf_known
+        if unknown:
+            raise PipelineError(f"{path}: unknown ekf_node parameter(s) {', '.join(sorted(unknown))}")
+        if p:
+            config.ekf[seg] = {**config.ekf.get(seg, {}), **p}
+    cal = _node_params(doc, "calibration_node")
+    config.calibration.update(cal)
+    if "detection_period_s" in cal:
+        config.detection_period_s = float(cal["detection_period_s"])
+    if "max_buffer_s" in cal:
+        config.max_buffer_s = float(cal["max_buffer_s"])
+    config.joint.update(_node_params(doc, "joint_angle_node"))
+    if config.segments is None and "segments" in config.joint:
+        config.segments = tuple(config.joint["segments"])
+    return config
+
+
+def ekf_parameters_for(config: PipelineConfig, segment: str):
+    """(EkfParameters, history_s) of one segment, as the EKF node builds them."""
+    from ekf_fusion.ekf_node import _FILTER_PARAMETERS
+    from ekf_fusion.filter import EkfParameters
+    p = {**config.ekf.get("*", {}), **config.ekf.get(segment, {})}
+    values = {k: (float(v) if k in _FILTER_PARAMETERS else v) for k, v in p.items()
+              if k in _FILTER_PARAMETERS or k == "rest_bias_update"}
+    try:
+        params = EkfParameters(**values)
+    except (TypeError, ValueError) as exc:
+        raise PipelineError(f"EKF parameters for {segment}: {exc}") from None
+    return params, float(p.get("history_s", config.history_s))
+
+
+def calibration_thresholds(config: PipelineConfig):
+    from calibration.anatomical import CalibrationThresholds
+    keys = ("min_static_s", "min_functional_rate_rad_s", "accel_saturation_m_s2", "gyro_saturation_rad_s")
+    return CalibrationThresholds(**{k: float(config.calibration[k]) for k in keys if k in config.calibration})
+
+
+# --- reading the raw session ------------------------------------------------------------------
+
+@dataclass
+class RawSegment:
+    """One segment's raw samples: ``stamp_ns`` (N,), ``t`` (N,) s, ``gyro``/``accel`` (N, 3)
+    sensor frame, ``log_ns`` (N,) recorder receive times, the CDR payloads (for the copy)."""
+    segment: str
+    stamp_ns: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    log_ns: np.ndarray
+    frame_id: str = ""
+    gyro_cov: np.ndarray | None = None
+    accel_cov: np.ndarray | None = None
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.stamp_ns * 1e-9
+
+
+@dataclass
+class RawSession:
+    path: str
+    segments: dict                      # seg -> RawSegment
+    calibrations: dict                  # seg -> list of (log_ns, stamp_ns, Rotation)
+    recorded_imu_first_ns: dict         # seg -> first recorded imu/data stamp
+    recorded_joint_angles: tuple | None  # (stamps_ns (M,), names, positions (M, J)) or None
+    session_info: dict
+    passthrough: list                   # (topic, type, qos, [(log_ns, data)]) copied to the output
+    start_ns: int = 0                   # first raw sample stamp
+
+
+def _raw_topic(seg):
+    return f"/{seg}/{contract.TOPIC_IMU_RAW}"
+
+
+def load_session(path, segments=None, progress=None) -> RawSession:
+    """Read the raw IMU streams (and recorded calibration/outputs) of a bag.
+
+    Raises PipelineError naming the bag for a bad/truncated bag, missing topics or foreign types.
+    """
+    try:
+        reader = BagReader(path)
+    except BagError as exc:
+        raise PipelineError(str(exc)) from None
+    topics = reader.topics
+    if segments is None:
+        segments = tuple(s for s in contract.SEGMENTS if _raw_topic(s) in topics)
+    if not segments:
+        raw = [t for t in topics if t.endswith("/" + contract.TOPIC_IMU_RAW)]
+        raise PipelineError(f"{path}: no <segment>/{contract.TOPIC_IMU_RAW} topic of a contract segment "
+                            f"(topics: {', '.join(sorted(topics)) or 'none'}"
+                            + (f"; unknown segments {', '.join(raw)}" if raw else "") + ")")
+    for seg in segments:
+        try:
+            contract.check_segment(seg)
+        except ValueError as exc:
+            raise PipelineError(f"{path}: {exc}") from None
+        info = topics.get(_raw_topic(seg))
+        if info is None:
+            raise PipelineError(f"{path}: no topic {_raw_topic(seg)} (segment {seg} requested)")
+        if info.type != IMU_TYPE:
+            raise PipelineError(f"{path}: {_raw_topic(seg)} has type {info.type}, expected {IMU_TYPE}")
+        if info.message_count < 2:
+            raise PipelineError(f"{path}: {_raw_topic(seg)} has {info.message_count} message(s)")
+    cal_topics = {f"/{s}/{contract.TOPIC_CALIBRATION}": s for s in segments}
+    imu_topics = {f"/{s}/{contract.TOPIC_IMU}": s for s in segments}
+    ja_topic = "/" + contract.TOPIC_JOINT_ANGLES
+    for t, s in cal_topics.items():
+        if t in topics and topics[t].type != CALIBRATION_TYPE:
+            raise PipelineError(f"{path}: {t} has type {topics[t].type}, expected {CALIBRATION_TYPE}")
+    raw_data = {s: ([], []) for s in segments}
+    raw_topic_seg = {_raw_topic(s): s for s in segments}
+    cal_data = {s: [] for s in segments}
+    imu_first = {}
+    ja = []
+    passthrough = {}
+    copy_topics = set(raw_topic_seg) | {SESSION_INFO_TOPIC}
+    total = max(1, reader.message_count)
+    done = 0
+    try:
+        for m in reader.messages(ordered=False):  # per-topic order is kept; streams are sorted below
+            done += 1
+            if progress is not None and done % 20000 == 0:
+                progress("reading", done / total)
+            seg = raw_topic_seg.get(m.topic)
+            if seg is not None:
+                raw_data[seg][0].append(m.data)
+                raw_data[seg][1].append(m.log_time_ns)
+            elif m.topic in cal_topics:
+                cal_data[cal_topics[m.topic]].append((m.log_time_ns, m.data))
+            elif m.topic in imu_topics:
+                s = imu_topics[m.topic]
+                if s not in imu_first and topics[m.topic].type == IMU_TYPE:
+                    from validation.bagio import header_stamp_ns
+                    imu_first[s] = header_stamp_ns(m.data)
+            elif m.topic == ja_topic and topics[m.topic].type == JOINT_STATE_TYPE:
+                ja.append(m.data)
+            if m.topic in copy_topics:
+                passthrough.setdefault(m.topic, []).append((m.log_time_ns, m.data))
+    except BagError as exc:
+        raise PipelineError(str(exc)) from None
+    segs = {}
+    for seg in segments:
+        datas, logs = raw_data[seg]
+        try:
+            arr = decode_imu(datas)
+        except Exception as exc:
+            raise PipelineError(f"{path}: {_raw_topic(seg)}: undecodable Imu payload ({exc})") from None
+        order = np.argsort(arr.stamp_ns, kind="stable")
+        if np.any(np.diff(order) < 0):
+            # The bridge publishes in stamp order; a reordered bag is replayed as the node saw it.
+            order = np.arange(len(order))
+        segs[seg] = RawSegment(seg, arr.stamp_ns[order], arr.gyro[order], arr.accel[order],
+                               np.asarray(logs, np.int64)[order], arr.frame_id,
+                               arr.gyro_cov[order], arr.accel_cov[order])
+    cals = {}
+    from imu_driver.ros_common import quaternion_msg_to_rotation, stamp_to_ns
+    for seg, items in cal_data.items():
+        out = []
+        for log_ns, msg in zip([i[0] for i in items], decode_messages(CALIBRATION_TYPE, [i[1] for i in items])):
+            if msg.header.frame_id != seg or msg.child_frame_id != contract.imu_frame(seg):
+                continue  # the EKF node rejects these too
+            try:
+                rot = quaternion_msg_to_rotation(msg.transform.rotation)
+            except ValueError:
+                continue
+            out.append((log_ns, stamp_to_ns(msg.header.stamp), rot))
+        if out:
+            cals[seg] = out
+    rec_ja = None
+    if ja:
+        msgs = decode_messages(JOINT_STATE_TYPE, ja)
+        names = tuple(msgs[0].name)
+        rec_ja = (np.array([stamp_to_ns(m.header.stamp) for m in msgs], np.int64), names,
+                  np.array([list(m.position) if tuple(m.name) == names and len(m.position) == len(names)
+                            else [np.nan] * len(names) for m in msgs]))
+    pt = []
+    for topic, items in passthrough.items():
+        info = topics[topic]
+        pt.append((topic, info.type, info.offered_qos_profiles, items))
+    start = min(int(s.stamp_ns[0]) for s in segs.values())
+    return RawSession(str(path), segs, cals, imu_first, rec_ja, reader.session_info(), pt, start)
+
+
+def apply_sensor_calibration(session: RawSession, directory) -> dict:
+    """Apply per-board sensor calibration files (imu_driver.sensor_calibration YAML) to the raw
+    samples, assuming they were recorded with nominal scaling (bridge without a calibration file).
+
+    Files are matched to segments by their ``segment`` field, else by ``board_id`` through the
+    session's rig configuration.  Returns seg → file used; raises PipelineError on a bad file.
+    """
+    from imu_driver.sensor_calibration import CalibrationFileError, load_sensor_calibration
+    d = Path(directory)
+    if not d.is_dir():
+        raise PipelineError(f"{d}: sensor calibration directory does not exist")
+    board_seg = {r.get("board_id"): r.get("segment") for r in session.session_info.get("rig", [])}
+    used = {}
+    for f in sorted(d.glob("*.y*ml")):
+        try:
+            cal = load_sensor_calibration(f)
+        except (CalibrationFileError, OSError) as exc:
+            raise PipelineError(f"{f}: {exc}") from None
+        seg = cal.segment or board_seg.get(cal.board_id)
+        if seg in session.segments:
+            raw = session.segments[seg]
+            raw.accel, raw.gyro = cal.apply(raw.accel, raw.gyro)
+            used[seg] = str(f)
+    if not used:
+        raise PipelineError(f"{d}: no sensor calibration file matches a segment of {session.path}")
+    return used
+
+
+# --- calibration --------------------------------------------------------------------------------
+
+def common_time_base(session: RawSession, segments, upto_ns=None, from_ns=None):
+    """The calibration node's arrays: first segment's stamps within the span all segments
+    cover (optionally ``from_ns ≤ stamp ≤ upto_ns``), the others linearly interpolated.
+
+    Returns (stamps_ns (N,), t (N,) s from stamps[0], gyro, accel) or None.
+    """
+    sel = {}
+    for seg in segments:
+        s = session.segments[seg].stamp_ns
+        lo = 0 if from_ns is None else int(np.searchsorted(s, from_ns, "left"))
+        hi = len(s) if upto_ns is None else int(np.searchsorted(s, upto_ns, "right"))
+        sel[seg] = (lo, hi)
+        if hi - lo < 2:
+            return None
+    ref = session.segments[segments[0]]
+    stamps = ref.stamp_ns[sel[segments[0]][0]:sel[segments[0]][1]]
+    lo = max(session.segments[s].stamp_ns[sel[s][0]] for s in segments)
+    hi = min(session.segments[s].stamp_ns[sel[s][1] - 1] for s in segments)
+    stamps = stamps[(stamps >= lo) & (stamps <= hi)]
+    if stamps.size < 2:
+        return None
+    t = (stamps - stamps[0]) * 1e-9
+    gyro, accel = {}, {}
+    for seg in segments:
+        r = session.segments[seg]
+        a, b = sel[seg]
+        ts = (r.stamp_ns[a:b] - stamps[0]) * 1e-9
+        g, acc = r.gyro[a:b], r.accel[a:b]
+        gyro[seg] = np.stack([np.interp(t, ts, g[:, k]) for k in range(3)], axis=1)
+        accel[seg] = np.stack([np.interp(t, ts, acc[:, k]) for k in range(3)], axis=1)
+    return stamps, t, gyro, accel
+
+
+@dataclass
+class SessionCalibration:
+    """Per segment ``q_segment_sensor`` (Rotation), reference stamp (ns), and the stamp (ns)
+    after which the live graph had it (the EKF nodes start publishing after it)."""
+    segment_from_sensor: dict
+    reference_ns: int
+    available_after_ns: dict
+    source: str
+    phases: dict = field(default_factory=dict)
+    quality: dict = field(default_factory=dict)
+    log_ns: dict = field(default_factory=dict)
+
+
+def _check_coverage(session, segments, stamps, phases):
+    from calibration.anatomical import CalibrationError
+    from calibration.calibration_node import MIN_COVERAGE
+    dt_ns = np.median(np.diff(stamps))
+    for name, (i0, i1) in phases.items():
+        lo, hi = stamps[i0], stamps[i1 - 1]
+        for seg in segments:
+            st = session.segments[seg].stamp_ns
+            have = int(np.count_nonzero((st >= lo) & (st <= hi)))
+            own = np.median(np.diff(st)) if st.size > 1 else dt_ns
+            if have < MIN_COVERAGE * (hi - lo) / own:
+                raise CalibrationError(f"sensor {seg} missing from phase '{name}' ({have} of "
+                                       f"~{int((hi - lo) / dt_ns + 1)} samples)", redo=[name])
+
+
+def _windows_to_phases(session, segments, windows, stamps):
+    from calibration.anatomical import PHASE_STATIC, PHASE_STATIC_END, required_phases
+    needed = required_phases(segments)
+    functional = [p for p in needed if p not in (PHASE_STATIC, PHASE_STATIC_END)]
+    phases = {}
+    span = (stamps[-1] - session.start_ns) * 1e-9
+    for name, (a, b) in windows.items():
+        if name == "functional":
+            if len(functional) != 1:
+                raise PipelineError(f"{session.path}: --functional needs a phase name (NAME=START:END) "
+                                    f"for these segments: one of {', '.join(functional)}")
+            name = functional[0]
+        if name not in needed:
+            raise PipelineError(f"{session.path}: window for phase '{name}' but the protocol of "
+                                f"{', '.join(segments)} is {', '.join(needed)}")
+        if not (0.0 <= a < b <= span + 1e-9):
+            raise PipelineError(f"{session.path}: window {name} {a:g}:{b:g} s is outside the data "
+                                f"(0:{span:.3f} s from the first raw sample)")
+        lo = session.start_ns + int(round(a * 1e9))
+        hi = session.start_ns + int(round(b * 1e9))
+        i0, i1 = int(np.searchsorted(stamps, lo, "left")), int(np.searchsorted(stamps, hi, "right"))
+        if i1 - i0 < 2:
+            raise PipelineError(f"{session.path}: window {name} {a:g}:{b:g} s holds fewer than 2 samples")
+        phases[name] = (i0, i1)
+    return phases
+
+
+def find_calibration(session: RawSession, segments, config: PipelineConfig) -> SessionCalibration:
+    """The session's anatomical calibration, from the recorded messages or computed.
+
+    Computed automatically, the data are scanned as the calibration node scans its buffer
+    (every ``detection_period_s`` of sample time, at most ``max_buffer_s`` back, restarting
+    after a refused attempt); with windows, ``calibrate`` runs on them directly.
+    """
+    from calibration.anatomical import CalibrationError, calibrate, scan_protocol
+    if config.use_recorded_calibration:
+        missing = [s for s in segments if s not in session.calibrations]
+        if missing:
+            raise PipelineError(f"{session.path}: --use-recorded-calibration but no valid "
+                                f"{contract.TOPIC_CALIBRATION} recorded for {', '.join(missing)}")
+        last = {s: session.calibrations[s][-1] for s in segments}
+        return SessionCalibration({s: last[s][2] for s in segments}, last[segments[0]][1],
+                                  {s: _arrival_stamp(session, s, last[s][0]) for s in segments},
+                                  "recorded", log_ns={s: last[s][0] for s in segments})
+    th = calibration_thresholds(config)
+    if config.windows:
+        data = common_time_base(session, segments)
+        if data is None:
+            raise PipelineError(f"{session.path}: the segments' samples do not overlap in time")
+        stamps, t, gyro, accel = data
+        phases = _windows_to_phases(session, segments, config.windows, stamps)
+        try:
+            from calibration.anatomical import detect_phases
+            if set(phases) != set(_needed(segments)):
+                try:
+                    auto = detect_phases(t, gyro, accel, segments, th)
+                except CalibrationError as exc:
+                    missing = [p for p in _needed(segments) if p not in phases]
+                    raise PipelineError(f"{session.path}: windows given for {', '.join(phases)}; "
+                                        f"finding {', '.join(missing)} automatically failed: {exc}") from None
+                phases = {**auto, **phases}
+            _check_coverage(session, segments, stamps, phases)
+            res = calibrate(t, gyro, accel, segments, phases=phases, thresholds=th)
+        except CalibrationError as exc:
+            raise PipelineError(f"{session.path}: calibration refused: {exc}") from None
+        ref = int(stamps[res.reference_index])
+        done = int(stamps[max(i1 for _, i1 in phases.values()) - 1])
+        return _session_calibration(res, ref, {s: done for s in segments}, "windows", segments, t, stamps)
+    # Automatic, as the node: ticks of detection_period_s over the data received so far.
+    period_ns = int(config.detection_period_s * 1e9)
+    buffer_ns = int(config.max_buffer_s * 1e9)
+    first = session.start_ns
+    last = max(int(s.stamp_ns[-1]) for s in session.segments.values() if s.segment in segments)
+    ticks = np.arange(first + period_ns, last + period_ns, period_ns, dtype=np.int64)
+    cleared_at = None
+    reason = "protocol never completed"
+    k = 0
+    while k < len(ticks):
+        def complete(i):
+            lo = cleared_at if cleared_at is not None else max(first, int(ticks[i]) - buffer_ns)
+            d = common_time_base(session, segments, upto_ns=int(ticks[i]), from_ns=lo)
+            if d is None:
+                return None, None
+            try:
+                found, nxt = scan_protocol(d[1], d[2], d[3], segments, th)
+            except CalibrationError:
+                return None, d
+            return (found if nxt is None else None), d
+        # The first complete tick: exponential then binary search (completion persists).
+        lo_i, step = k, 1
+        hi_i = None
+        while lo_i < len(ticks):
+            probe = min(len(ticks) - 1, k + step - 1)
+            if complete(probe)[0] is not None:
+                hi_i = probe
+                break
+            if probe == len(ticks) - 1:
+                break
+            lo_i = probe + 1
+            step *= 2
+        if hi_i is None:
+            break
+        a, b = lo_i, hi_i
+        while a < b:
+            mid = (a + b) // 2
+            if complete(mid)[0] is not None:
+                b = mid
+            else:
+                a = mid + 1
+        found, d = complete(a)
+        stamps, t, gyro, accel = d
+        try:
+            _check_coverage(session, segments, stamps, found)
+            res = calibrate(t, gyro, accel, segments, phases=found, thresholds=th)
+        except CalibrationError as exc:
+            reason = f"calibration refused at {(int(ticks[a]) - first) * 1e-9:.1f} s: {exc}"
+            cleared_at = int(ticks[a]) + 1  # the node clears its buffers and starts over
+            k = a + 1
+            continue
+        ref = int(stamps[res.reference_index])
+        return _session_calibration(res, ref, {s: int(ticks[a]) for s in segments}, "automatic", segments,
+                                    t, stamps)
+    raise PipelineError(f"{session.path}: no calibration: {reason} (give --static/--functional windows, or "
+                        f"--use-recorded-calibration)")
+
+
+def _needed(segments):
+    from calibration.anatomical import required_phases
+    return required_phases(segments)
+
+
+def _session_calibration(res, ref_ns, after, source, segments, t, stamps):
+    return SessionCalibration(dict(res.segment_from_sensor), ref_ns, after, source,
+                              phases={k: v for k, v in res.phases.items()}, quality=res.quality)
+
+
+def _arrival_stamp(session: RawSession, seg: str, log_ns: int) -> int:
+    """Stamp of the last raw sample the recorder received before the calibration message:
+    the EKF node had the calibration from the next sample on (approximately: the recorder
+    and the EKF node are different subscribers)."""
+    r = session.segments[seg]
+    i = int(np.searchsorted(r.log_ns, log_ns, "right"))
+    return int(r.stamp_ns[i - 1]) if i > 0 else int(r.stamp_ns[0]) - 1
+
+
+# --- orientations (per segment, the EKF node's loop) --------------------------------------------
+
+@dataclass
+class SegmentOrientations:
+    """EKF node output of one segment over the bag: ``published`` (N,) bool, and for the
+    published samples ``q_world_segment_xyzw`` (N, 4, ROS order as on the wire), angular rate
+    and specific force in the segment frame (N, 3), orientation covariance (N, 9)."""
+    segment: str
+    published: np.ndarray
+    q_xyzw: np.ndarray
+    rate: np.ndarray
+    accel: np.ndarray
+    orientation_cov: np.ndarray
+    counts: dict
+    heading_offset: float
+    reference_lookup: str
+    stamp_ns: np.ndarray | None = None
+    rate_cov: np.ndarray | None = None
+    accel_cov: np.ndarray | None = None
+
+
+def run_segment(seg: str, stamp_ns, gyro, accel, params, history_s, segment_from_sensor, reference_ns,
+                start_after_ns) -> SegmentOrientations:
+    """The EKF node over one recording: every sample through ``OrientationEkf.update``; published
+    (as ``imu/data``) from the first sample stamped after ``start_after_ns`` once initialised."""
+    from ekf_fusion.filter import OrientationEkf, SampleStatus
+    from ekf_fusion.segment_frame import OrientationHistory, SegmentFrame
+    n = len(stamp_ns)
+    ekf = OrientationEkf(params)
+    history = OrientationHistory(history_s)
+    frame = None
+    published = np.zeros(n, dtype=bool)
+    q_all = np.full((n, 4), np.nan)
+    bias_all = np.zeros((n, 3))
+    cov_all = np.zeros((n, 3, 3))
+    rejected = (SampleStatus.NON_FINITE, SampleStatus.OUT_OF_ORDER)
+    t_all = [int(s) * 1e-9 for s in stamp_ns]  # stamp_to_ns(stamp) * 1e-9, as the node
+    for i in range(n):
+        t_s = t_all[i]
+        q = ekf.update(t_s, gyro[i], accel[i])
+        if ekf.status in rejected or not ekf.initialised:
+            continue
+        history.add(t_s, q)
+        if frame is None:
+            if int(stamp_ns[i]) <= start_after_ns:
+                continue
+            frame = SegmentFrame(segment_from_sensor, reference_ns * 1e-9)
+            frame.resolve(history)
+        published[i] = True
+        q_all[i] = q
+        bias_all[i] = ekf.bias
+        cov_all[i] = ekf.attitude_covariance_world()
+    if frame is None:
+        return SegmentOrientations(seg, published, np.zeros((n, 4)), np.zeros((n, 3)), np.zeros((n, 3)),
+                                   np.zeros((n, 9)), dict(ekf.counts), math.nan, "never published")
+    from imu_driver.rotations import rotation_from_wxyz, rotation_to_xyzw
+    idx = np.flatnonzero(published)
+    q_xyzw = np.zeros((n, 4))
+    rate = np.zeros((n, 3))
+    acc = np.zeros((n, 3))
+    cov = np.zeros((n, 9))
+    if idx.size:
+        world_from_segment = frame.world_from_segment(rotation_from_wxyz(q_all[idx]))
+        q_xyzw[idx] = rotation_to_xyzw(world_from_segment)  # what rotation_to_quaternion_msg writes
+        rz = frame._correction.as_matrix()
+        cov[idx] = np.einsum("ij,njk,lk->nil", rz, cov_all[idx], rz).reshape(-1, 9)
+        rate[idx] = frame.segment_from_sensor.apply(gyro[idx] - bias_all[idx])
+        acc[idx] = frame.segment_from_sensor.apply(accel[idx])
+    return SegmentOrientations(seg, published, q_xyzw, rate, acc, cov, dict(ekf.counts),
+                               frame.heading_offset, frame.lookup)
+
+
+def _run_segment_job(args):
+    return run_segment(*args)
+
+
+# --- joint angles (the joint-angle node's pairing and estimator) --------------------------------
+
+@dataclass
+class JointAngleSeries:
+    """``stamps_ns`` (M,), ``names`` (J,), ``positions``/``sigma`` (M, J) rad (NaN: invalid),
+    ``header_segment`` (M,) the segment whose header stamps each instant, ``log_ns`` (M,)."""
+    stamps_ns: np.ndarray
+    names: tuple
+    positions: np.ndarray
+    sigma: np.ndarray
+    header_segment: list
+    log_ns: np.ndarray
+
+
+def pair_instants(orientations: dict, segments, tol_ns: int, log_ns: dict):
+    """Group published samples into instants as the joint-angle node does (by stamp only):
+    a sample joins the pending instant within ``tol_ns`` that lacks its segment, else opens
+    one; instants come out in stamp order. Returns list of (key_ns, {seg: (stamp_ns, i)})."""
+    events = []
+    for order, seg in enumerate(segments):
+        o = orientations[seg]
+        for i in np.flatnonzero(o.published):
+            events.append((int(o.stamp_ns[i]), order, seg, int(i)))
+    events.sort()
+    instants = []
+    pending = []  # open instants (key, dict), stamps increase so only recent ones can match
+    for st, _, seg, i in events:
+        best = None
+        for inst in pending:
+            d = abs(inst[0] - st)
+            if d <= tol_ns and seg not in inst[1] and (best is None or d < abs(best[0] - st)):
+                best = inst
+        if best is None:
+            best = (st, {})
+            pending.append(best)
+            instants.append(best)
+        best[1][seg] = (st, i)
+        pending = [p for p in pending if st - p[0] <= tol_ns]
+    return instants
+
+
+def compute_joint_angles(orientations: dict, segments, joint_params: dict, log_ns: dict) -> JointAngleSeries:
+    from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
+    from imu_driver.rotations import xyzw_to_wxyz
+    tol_ns = int(round(float(joint_params.get("sync_tolerance_s", 0.002)) * 1e9))
+    est = JointAngleEstimator(segments, HeadingCorrectionParameters(
+        enabled=bool(joint_params.get("heading_correction", True))),
+        math.radians(float(joint_params.get("orientation_sigma_deg", 1.0))))
+    max_sigma = math.radians(float(joint_params.get("max_uncertainty_deg", 15.0)))
+    instants = pair_instants(orientations, segments, tol_ns, log_ns)
+    wxyz = {s: xyzw_to_wxyz(orientations[s].q_xyzw) for s in segments}
+    m, j = len(instants), len(est.names)
+    stamps = np.empty(m, np.int64)
+    pos = np.empty((m, j))
+    sig = np.empty((m, j))
+    head = []
+    logs = np.empty(m, np.int64)
+    for k, (key, members) in enumerate(instants):
+        ref = next(s for s in segments if s in members)
+        stamp_ns = members[ref][0]
+        sample = est.update_wxyz(stamp_ns * 1e-9, {s: wxyz[s][i] for s, (_, i) in members.items()})
+        a = sample.angles.copy()
+        e = sample.sigma.copy()
+        over = sample.valid & (e > max_sigma)
+        a[over] = np.nan
+        e[over] = np.nan
+        stamps[k], pos[k], sig[k] = stamp_ns, a, e
+        head.append(ref)
+        logs[k] = max(int(log_ns[s][i]) for s, (_, i) in members.items())
+    return JointAngleSeries(stamps, tuple(est.names), pos, sig, head, logs)
+
+
+# --- CDR encoders for the outputs (vectorized; decoded identically by rclpy) --------------------
+
+def _cdr_header(stamp_ns: np.ndarray, frame_id: str):
+    sec, nsec = np.divmod(np.asarray(stamp_ns, np.int64), 1_000_000_000)
+    fid = frame_id.encode() + b"\x00"
+    n = len(stamp_ns)
+    head = np.zeros((n, 4 + 12 + len(fid)), np.uint8)
+    head[:, 1] = 1  # CDR little endian encapsulation
+    head[:, 4:8] = sec.astype("<i4").view(np.uint8).reshape(n, 4)
+    head[:, 8:12] = nsec.astype("<u4").view(np.uint8).reshape(n, 4)
+    head[:, 12:16] = np.frombuffer(np.uint32(len(fid)).astype("<u4").tobytes(), np.uint8)
+    head[:, 16:] = np.frombuffer(fid, np.uint8)
+    return head
+
+
+def _pad_to(arr: np.ndarray, align: int) -> np.ndarray:
+    body = arr.shape[1] - 4
+    pad = (-body) % align
+    return np.hstack([arr, np.zeros((arr.shape[0], pad), np.uint8)]) if pad else arr
+
+
+def encode_imu(stamp_ns, frame_id: str, q_xyzw, q_cov, rate, rate_cov, accel, accel_cov) -> list:
+    """CDR ``sensor_msgs/Imu`` payloads for N samples (arrays (N, 4), (N, 9), (N, 3), ...)."""
+    head = _pad_to(_cdr_header(stamp_ns, frame_id), 8)
+    doubles = np.hstack([q_xyzw, q_cov, rate, rate_cov, accel, accel_cov]).astype("<f8")
+    block = np.hstack([head, doubles.view(np.uint8).reshape(len(head), -1)])
+    return [r.tobytes() for r in block]
+
+
+def encode_joint_state(stamp_ns, frame_ids, names, positions, efforts) -> list:
+    """CDR ``sensor_msgs/JointState`` payloads (empty velocity), one per row."""
+    out = []
+    by_frame = {}
+    for k, f in enumerate(frame_ids):
+        by_frame.setdefault(f, []).append(k)
+    n_j = len(names)
+    rows = [None] * len(stamp_ns)
+    for f, ks in by_frame.items():
+        ks = np.asarray(ks)
+        head = _pad_to(_cdr_header(np.asarray(stamp_ns)[ks], f), 4)
+        parts = [np.uint32(n_j).astype("<u4").tobytes()]
+        for name in names:
+            b = name.encode() + b"\x00"
+            cur = sum(len(p) for p in parts) + head.shape[1] - 4
+            parts.append(b"\x00" * ((-cur) % 4))
+            parts.append(np.uint32(len(b)).astype("<u4").tobytes() + b)
+        names_blob = b"".join(parts)
+        prefix = np.hstack([head, np.tile(np.frombuffer(names_blob, np.uint8), (len(ks), 1))])
+
+        def seq(prefix, values):
+            # uint32 length (4-aligned), then float64 data aligned to 8
+            prefix = _pad_to(prefix, 4)
+            ln = np.tile(np.frombuffer(np.uint32(values.shape[1]).astype("<u4").tobytes(), np.uint8),
+                         (len(prefix), 1))
+            prefix = np.hstack([prefix, ln])
+            if values.shape[1]:
+                prefix = _pad_to(prefix, 8)
+                prefix = np.hstack([prefix, values.astype("<f8").view(np.uint8).reshape(len(prefix), -1)])
+            return prefix
+
+        blk = seq(prefix, np.asarray(positions)[ks])
+        blk = seq(blk, np.zeros((len(ks), 0)))
+        blk = seq(blk, np.asarray(efforts)[ks])
+        for r, k in zip(blk, ks):
+            rows[k] = r.tobytes()
+    out.extend(rows)
+    return out
+
+
+def rotate_covariances(cov9: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Row-major 3×3 covariances (N, 9) into the segment frame (``r`` = segment_from_sensor
+    matrix), keeping rows marked unknown (``[0] < 0``) or non-finite as they are (EKF node rule)."""
+    c = np.asarray(cov9, dtype=float).reshape(-1, 3, 3)
+    out = np.einsum("ij,njk,lk->nil", r, c, r).reshape(-1, 9)
+    keep = (c[:, 0, 0] < 0.0) | ~np.all(np.isfinite(c.reshape(-1, 9)), axis=1)
+    out[keep] = np.asarray(cov9, dtype=float)[keep]
+    return out
+
+
+def encode_transform(stamp_ns: int, frame_id: str, child: str, rot) -> bytes:
+    from geometry_msgs.msg import TransformStamped
+    from rclpy.serialization import serialize_message
+    from imu_driver.ros_common import ns_to_stamp, rotation_to_quaternion_msg
+    msg = TransformStamped()
+    ns_to_stamp(stamp_ns, msg.header.stamp)
+    msg.header.frame_id = frame_id
+    msg.child_frame_id = child
+    rotation_to_quaternion_msg(rot, msg.transform.rotation)
+    return serialize_message(msg)
+
+
+# --- the whole pipeline --------------------------------------------------------------------------
+
+@dataclass
+class PipelineResult:
+    segments: tuple
+    calibration: SessionCalibration
+    orientations: dict
+    joint_angles: JointAngleSeries
+    raw_samples: int
+    seconds: dict
+    session_span_s: float
+    output: str | None = None
+
+    @property
+    def realtime_factor(self) -> float:
+        total = sum(self.seconds.values())
+        return self.session_span_s / total if total > 0 else math.inf
+
+
+def run_pipeline(raw_bag, out_bag=None, config: PipelineConfig | None = None, csv_path=None,
+                 progress=None) -> PipelineResult:
+    """Reprocess ``raw_bag`` (see module docstring); write ``out_bag`` and ``csv_path`` if given.
+
+    ``progress(stage, fraction)`` is called now and then for a progress bar.
+    Raises PipelineError for bad input (naming the file).
+    """
+    config = config or PipelineConfig()
+    timing = {}
+    t0 = time.perf_counter()
+    if out_bag is not None and Path(out_bag).exists():
+        raise PipelineError(f"{out_bag}: already exists; choose a new output bag")
+    session = load_session(raw_bag, config.segments, progress)
+    segments = tuple(config.segments or session.segments)
+    if config.sensor_calibration_dir:
+        apply_sensor_calibration(session, config.sensor_calibration_dir)
+    timing["read"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    cal = find_calibration(session, segments, config)
+    if config.use_recorded_calibration:
+        # Start where the live EKF node started publishing, when the bag tells us exactly.
+        for s in segments:
+            if s in session.recorded_imu_first_ns:
+                cal.available_after_ns[s] = session.recorded_imu_first_ns[s] - 1
+    timing["calibration"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jobs = []
+    for seg in segments:
+        r = session.segments[seg]
+        params, history_s = ekf_parameters_for(config, seg)
+        jobs.append((seg, r.stamp_ns, r.gyro, r.accel, params, history_s, cal.segment_from_sensor[seg],
+                     cal.reference_ns, cal.available_after_ns[seg]))
+    results = []
+    if config.jobs > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(max_workers=min(config.jobs, len(jobs))) as pool:
+            for k, res in enumerate(pool.map(_run_segment_job, jobs)):
+                results.append(res)
+                if progress:
+                    progress("orientation", (k + 1) / len(jobs))
+    else:
+        for k, job in enumerate(jobs):
+            results.append(run_segment(*job))
+            if progress:
+                progress("orientation", (k + 1) / len(jobs))
+    orientations = {}
+    for seg, res in zip(segments, results):
+        res.stamp_ns = session.segments[seg].stamp_ns
+        orientations[seg] = res
+        if not res.published.any():
+            raise PipelineError(f"{raw_bag}: segment {seg}: the EKF never produced an orientation after "
+                                f"the calibration ({res.reference_lookup}; filter counts {res.counts})")
+    timing["orientation"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    log_ns = {s: session.segments[s].log_ns for s in segments}
+    ja = compute_joint_angles(orientations, segments, config.joint, log_ns)
+    timing["joint_angles"] = time.perf_counter() - t0
+    if progress:
+        progress("joint angles", 1.0)
+    t0 = time.perf_counter()
+    if out_bag is not None:
+        write_output(out_bag, session, segments, cal, orientations, ja, config)
+    if csv_path is not None:
+        write_csv(csv_path, ja)
+    timing["write"] = time.perf_counter() - t0
+    span = max((s.stamp_ns[-1] - s.stamp_ns[0]) * 1e-9 for s in session.segments.values())
+    return PipelineResult(segments, cal, orientations, ja, sum(len(s.stamp_ns) for s in session.segments.values()),
+                          timing, float(span), str(out_bag) if out_bag else None)
+
+
+def write_output(out_bag, session: RawSession, segments, cal: SessionCalibration, orientations, ja, config):
+    from imu_driver.ros_common import CALIBRATION_QOS  # noqa: F401  (documented QoS below)
+    try:
+        w = BagWriter(out_bag, compression="zstd", flush_period_s=1.0, fsync=False, live_metadata=False)
+    except BagError as exc:
+        raise PipelineError(str(exc)) from None
+    try:
+        w.add_metadata("marcha_reprocess", {"source_bag": str(session.path), "calibration": cal.source,
+                                            "segments": ",".join(segments)})
+        if session.session_info:
+            import json
+            w.add_metadata(SESSION_METADATA_NAME, {"json": json.dumps(session.session_info)})
+        streams = []
+        if config.copy_raw:
+            for topic, type_name, qos, items in session.passthrough:
+                w.add_topic(topic, type_name, qos)
+                streams.append([(lt, topic, d) for lt, d in items])
+        cal_msgs = []
+        for seg in segments:
+            topic = f"/{seg}/{contract.TOPIC_CALIBRATION}"
+            w.add_topic(topic, CALIBRATION_TYPE, [qos_dict(depth=1, durability="transient_local")])
+            if cal.log_ns.get(seg) is not None:
+                lt = cal.log_ns[seg]
+            else:
+                r = session.segments[seg]
+                i = int(np.searchsorted(r.stamp_ns, cal.available_after_ns[seg], "right"))
+                lt = int(r.log_ns[min(i, len(r.log_ns) - 1)])
+            cal_msgs.append((lt, topic, encode_transform(cal.reference_ns, seg, contract.imu_frame(seg),
+                                                         cal.segment_from_sensor[seg])))
+        streams.append(cal_msgs)
+        for seg in segments:
+            topic = f"/{seg}/{contract.TOPIC_IMU}"
+            w.add_topic(topic, IMU_TYPE, [qos_dict(depth=200)])
+            o = orientations[seg]
+            r = session.segments[seg]
+            idx = np.flatnonzero(o.published)
+            rot = cal.segment_from_sensor[seg].as_matrix()
+            datas = encode_imu(r.stamp_ns[idx], seg, o.q_xyzw[idx], o.orientation_cov[idx], o.rate[idx],
+                               rotate_covariances(r.gyro_cov[idx], rot), o.accel[idx],
+                               rotate_covariances(r.accel_cov[idx], rot))
+            streams.append(list(zip(r.log_ns[idx].tolist(), [topic] * len(idx), datas)))
+        ja_topic = "/" + contract.TOPIC_JOINT_ANGLES
+        w.add_topic(ja_topic, JOINT_STATE_TYPE, [qos_dict(depth=10)])
+        datas = encode_joint_state(ja.stamps_ns, ja.header_segment, ja.names, ja.positions, ja.sigma)
+        streams.append(list(zip(ja.log_ns.tolist(), [ja_topic] * len(datas), datas)))
+        import heapq
+        for lt, topic, data in heapq.merge(*[sorted(s, key=lambda x: x[0]) for s in streams], key=lambda x: x[0]):
+            w.write(topic, int(lt), data)
+        w.close()
+    except BagError as exc:
+        raise PipelineError(str(exc)) from None
+
+
+def write_csv(path, ja: JointAngleSeries) -> None:
+    """``stamp`` (s of sample time) then one column per joint name, radians (NaN: invalid)."""
+    try:
+        with open(path, "w", encoding="utf8") as f:
+            f.write(",".join(("stamp",) + tuple(ja.names)) + "\n")
+            stamps = ja.stamps_ns // 1_000_000_000
+            for k in range(len(ja.stamps_ns)):
+                s = f"{int(stamps[k])}.{int(ja.stamps_ns[k] % 1_000_000_000):09d}"
+                f.write(s + "," + ",".join(repr(float(v)) for v in ja.positions[k]) + "\n")
+    except OSError as exc:
+        raise PipelineError(f"{path}: cannot write CSV: {exc.strerror}") from None

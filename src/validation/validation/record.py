@@ -1,0 +1,290 @@
+"""``ros2 run validation record``: record the session's topics into a rosbag2 MCAP bag.
+
+:class:`RecorderNode` discovers topics from the graph (the contract's topics by
+default, or a list / regex parameter), subscribes each with QoS matching its
+publishers (transient-local for ``*/calibration``, reliable where the publishers are)
+and raw (serialized) delivery, and appends the CDR bytes to a
+:class:`validation.bagio.BagWriter`: chunks flushed at least every ``flush_period_s``
+so a SIGKILL loses at most that much (``ros2 run validation repair BAG`` then makes
+the bag readable).  The session context (subject, session, rig) goes into an MCAP
+metadata record ``marcha_session`` and a latched ``/session_info`` std_msgs/String
+JSON message; the calibration arrives on the recorded ``*/calibration`` topics.
+"""
+from __future__ import annotations
+
+import json
+import re
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from imu_driver import contract
+from imu_driver.ros_common import (CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, JOINT_ANGLES_QOS,
+                                   DiagnosticsPublisher, ParameterError, declare, run_node)
+from validation.bagio import (COMPRESSIONS, SESSION_INFO_TOPIC, SESSION_METADATA_NAME, BagError,
+                              BagWriter, qos_dict, qos_profile_to_dict)
+
+_SEG = "|".join(contract.SEGMENTS)
+# Every stream of the public contract, in any of the contract's segment namespaces.
+CONTRACT_TOPIC_REGEX = (rf"^/({_SEG})/({re.escape(contract.TOPIC_IMU_RAW)}|{re.escape(contract.TOPIC_IMU)}"
+                        rf"|{contract.TOPIC_CALIBRATION})$"
+                        rf"|^/{contract.TOPIC_JOINT_ANGLES}$|^/calibration/status$"
+                        rf"|^{re.escape(contract.TOPIC_DIAGNOSTICS)}$")
+
+
+def contract_qos(topic: str) -> QoSProfile:
+    """The contract's subscription QoS for a recorded stream (by topic name)."""
+    if topic.endswith("/" + contract.TOPIC_CALIBRATION):
+        return CALIBRATION_QOS
+    if topic.endswith("/" + contract.TOPIC_IMU_RAW) or topic.endswith("/" + contract.TOPIC_IMU):
+        return IMU_QOS
+    if topic == "/" + contract.TOPIC_JOINT_ANGLES:
+        return JOINT_ANGLES_QOS
+    if topic == contract.TOPIC_DIAGNOSTICS:
+        return DIAGNOSTICS_QOS
+    return QoSProfile(depth=100)
+
+
+def matching_qos(topic: str, publisher_qos: list) -> QoSProfile:
+    """Subscription QoS that matches every current publisher of ``topic``.
+
+    Starts from the contract's profile (its depth), then, like rosbag2: reliable only if
+    every publisher is reliable (a reliable reader does not match a best-effort writer),
+    transient-local only if every publisher is (so a latched calibration is received).
+    """
+    base = contract_qos(topic)
+    reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in publisher_qos) if publisher_qos \
+        else base.reliability == ReliabilityPolicy.RELIABLE
+    latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in publisher_qos) if publisher_qos \
+        else base.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    depth = max([base.depth] + [q.depth for q in publisher_qos if q.depth])
+    return QoSProfile(history=base.history, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+def default_bag_name(subject_id: str, session_id: str) -> str:
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    parts = [p for p in ("marcha", subject_id, session_id, stamp) if p]
+    return "_".join(re.sub(r"[^A-Za-z0-9_.-]", "-", p) for p in parts)
+
+
+class RecorderNode(Node):
+    """Records contract topics to a rosbag2 MCAP bag; :meth:`close` finishes the bag."""
+
+    def __init__(self, **kwargs):
+        super().__init__(kwargs.pop("node_name", "recorder"), **kwargs)
+        p = {}
+        p["output"] = declare(self, "output", "", "Bag directory to create (must not exist); empty: "
+                              "marcha_<subject>_<session>_<UTC time> in the working directory.", read_only=True)
+        p["topics"] = declare(self, "topics", Parameter.Type.STRING_ARRAY,
+                              "Exact topic names to record (absolute); empty: use topic_regex.", read_only=True)
+        p["topic_regex"] = declare(self, "topic_regex", CONTRACT_TOPIC_REGEX,
+                                   "Python regex of topic names to record when 'topics' is empty "
+                                   "(default: every contract topic).", read_only=True)
+        p["compression"] = declare(self, "compression", "zstd", "MCAP chunk compression.",
+                                   read_only=True, choices=COMPRESSIONS)
+        p["flush_period_s"] = declare(self, "flush_period_s", 0.5, "Longest time (s) data waits in memory "
+                                      "before it is written and flushed: the most a crash can lose.",
+                                      read_only=True, min_value=0.05, max_value=1.0)
+        p["max_bag_size_mb"] = declare(self, "max_bag_size_mb", 0.0, "Split to a new MCAP file beyond this "
+                                       "size (MB); 0: no split by size.", read_only=True, min_value=0.0)
+        p["max_bag_duration_s"] = declare(self, "max_bag_duration_s", 0.0, "Split to a new MCAP file beyond "
+                                          "this duration (s); 0: no split by time.", read_only=True, min_value=0.0)
+        p["discovery_period_s"] = declare(self, "discovery_period_s", 0.5, "Period (s) of the topic "
+                                          "discovery scan.", read_only=True, min_value=0.05, max_value=10.0)
+        p["subject_id"] = declare(self, "subject_id", "", "Subject id stored in the bag.", read_only=True)
+        p["session_id"] = declare(self, "session_id", "", "Session id stored in the bag.", read_only=True)
+        p["segments"] = declare(self, "segments", list(contract.RIGHT_LEG_SEGMENTS),
+                                "Segments worn in this session (rig configuration).", read_only=True)
+        p["board_ids"] = declare(self, "board_ids", Parameter.Type.INTEGER_ARRAY,
+                                 "CAN board id per entry of 'segments' (rig configuration).", read_only=True)
+        p["firmware_versions"] = declare(self, "firmware_versions", Parameter.Type.STRING_ARRAY,
+                                         "Firmware version per entry of 'segments'.", read_only=True)
+        p["accel_range_g"] = declare(self, "accel_range_g", 8, "MPU-6050 accelerometer full scale (g).",
+                                     read_only=True, choices=(2, 4, 8, 16))
+        p["gyro_range_dps"] = declare(self, "gyro_range_dps", 1000, "MPU-6050 gyro full scale (deg/s).",
+                                      read_only=True, choices=(250, 500, 1000, 2000))
+        p["sensor_calibration_dir"] = declare(self, "sensor_calibration_dir", "", "Directory of the boards' "
+                                              "sensor (six-position) calibration files to store in the bag.",
+                                              read_only=True)
+        p["notes"] = declare(self, "notes", "", "Free text stored with the session.", read_only=True)
+        for key in ("topics", "board_ids", "firmware_versions"):
+            p[key] = list(p[key] or [])
+        for seg in p["segments"]:
+            try:
+                contract.check_segment(seg)
+            except ValueError as exc:
+                raise ParameterError(f"parameter 'segments': {exc}") from None
+        for key in ("board_ids", "firmware_versions"):
+            if p[key] and len(p[key]) != len(p["segments"]):
+                raise ParameterError(f"parameter '{key}' has {len(p[key])} entries; 'segments' has "
+                                     f"{len(p['segments'])}")
+        try:
+            self._regex = re.compile(p["topic_regex"])
+        except re.error as exc:
+            raise ParameterError(f"parameter 'topic_regex': invalid regex: {exc}") from None
+        for t in p["topics"]:
+            if not t.startswith("/"):
+                raise ParameterError(f"parameter 'topics': {t!r} must be an absolute topic name")
+        self.params = p
+        out = p["output"] or default_bag_name(p["subject_id"], p["session_id"])
+        self.session_info = self._session_info(p)
+        try:
+            self.writer = BagWriter(out, compression=p["compression"], flush_period_s=p["flush_period_s"],
+                                    split_size_bytes=int(p["max_bag_size_mb"] * 1e6),
+                                    split_duration_s=p["max_bag_duration_s"],
+                                    custom_data={"subject_id": p["subject_id"], "session_id": p["session_id"]})
+            self.writer.add_metadata(SESSION_METADATA_NAME, {"json": json.dumps(self.session_info), **{
+                k: v for k, v in self.session_info.items() if isinstance(v, str)}})
+            self.writer.add_topic(SESSION_INFO_TOPIC, "std_msgs/msg/String",
+                                  [qos_dict(depth=1, durability="transient_local")])
+            self._write_session_info()
+        except BagError as exc:
+            raise ParameterError(f"parameter 'output': {exc}") from None
+        self.bag_path = Path(out)
+        self._subs = {}
+        self.counts = {}
+        self.error: str = ""
+        self._closed = False
+        self._diag = DiagnosticsPublisher(self, hardware_id="recorder")
+        self._diag.add_task("recording", self._diagnose)
+        self._discovery_timer = self.create_timer(p["discovery_period_s"], self.discover)
+        self._flush_timer = self.create_timer(p["flush_period_s"], self._flush)
+        what = ", ".join(p["topics"]) if p["topics"] else f"regex {p['topic_regex']}"
+        self.get_logger().info(
+            f"recording to {self.bag_path} ({p['compression']}, flush every {p['flush_period_s']} s, "
+            f"split {p['max_bag_size_mb']} MB / {p['max_bag_duration_s']} s); topics: {what}; "
+            f"subject '{p['subject_id']}', session '{p['session_id']}'")
+        self.discover()
+
+    # -- session context
+    def _session_info(self, p) -> dict:
+        rig = []
+        for i, seg in enumerate(p["segments"]):
+            rig.append({"segment": seg, "board_id": p["board_ids"][i] if p["board_ids"] else None,
+                        "firmware_version": p["firmware_versions"][i] if p["firmware_versions"] else None,
+                        "accel_range_g": p["accel_range_g"], "gyro_range_dps": p["gyro_range_dps"]})
+        info = {"subject_id": p["subject_id"], "session_id": p["session_id"], "notes": p["notes"],
+                "started_utc": datetime.now(timezone.utc).isoformat(), "rig": rig}
+        if p["sensor_calibration_dir"]:
+            d = Path(p["sensor_calibration_dir"])
+            if not d.is_dir():
+                raise ParameterError(f"parameter 'sensor_calibration_dir': {d} is not a directory")
+            info["sensor_calibration"] = {f.name: f.read_text(errors="replace")
+                                          for f in sorted(d.iterdir()) if f.is_file() and f.stat().st_size < 1e6}
+        return info
+
+    def _write_session_info(self) -> None:
+        from rclpy.serialization import serialize_message
+        from std_msgs.msg import String
+        self.writer.write(SESSION_INFO_TOPIC, self.get_clock().now().nanoseconds,
+                          serialize_message(String(data=json.dumps(self.session_info))))
+
+    # -- discovery and subscriptions
+    def _wanted(self, name: str) -> bool:
+        if self.params["topics"]:
+            return name in self.params["topics"]
+        return bool(self._regex.search(name))
+
+    def discover(self) -> None:
+        """Subscribe every wanted topic seen in the graph that is not subscribed yet."""
+        if self._closed or self.error:
+            return
+        for name, types in self.get_topic_names_and_types():
+            if name in self._subs or not self._wanted(name):
+                continue
+            if len(types) != 1:
+                self.get_logger().warn(f"topic {name} has several types {types}; not recorded", throttle_duration_sec=10.0)
+                continue
+            pubs = self.get_publishers_info_by_topic(name)
+            if not pubs:
+                continue  # only subscribers so far: wait for a publisher to learn its QoS
+            pub_qos = [pi.qos_profile for pi in pubs]
+            try:
+                self.writer.add_topic(name, types[0], [qos_profile_to_dict(q) for q in pub_qos])
+            except BagError as exc:
+                self._on_write_error(exc)
+                return
+            qos = matching_qos(name, pub_qos)
+            self.counts[name] = 0
+            self._subs[name] = self.create_subscription(
+                self._msg_class(types[0]), name, lambda data, topic=name: self._on_message(topic, data),
+                qos, raw=True)
+            self.get_logger().info(f"recording {name} [{types[0]}] ({qos.reliability.name.lower()}, "
+                                   f"{qos.durability.name.lower()}, depth {qos.depth})")
+
+    @staticmethod
+    def _msg_class(type_name: str):
+        from validation.bagio import message_class
+        return message_class(type_name)
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        if self.error or self._closed:
+            return
+        try:
+            self.writer.write(topic, self.get_clock().now().nanoseconds, data)
+        except BagError as exc:
+            self._on_write_error(exc)
+            return
+        self.counts[topic] += 1
+
+    def _flush(self) -> None:
+        if self.error or self._closed:
+            return
+        try:
+            self.writer.flush()
+        except BagError as exc:
+            self._on_write_error(exc)
+
+    def _on_write_error(self, exc: BagError) -> None:
+        if not self.error:
+            self.error = str(exc)
+            self.get_logger().error(f"recording stopped: {exc}")
+
+    def _diagnose(self):
+        n = sum(self.counts.values())
+        values = {"bag": str(self.bag_path), "topics": len(self._subs), "messages": n}
+        if self.error:
+            return DiagnosticsPublisher.ERROR, self.error, values
+        if not self._subs:
+            return DiagnosticsPublisher.WARN, "no topic to record yet", values
+        return DiagnosticsPublisher.OK, f"recording {len(self._subs)} topics", values
+
+    # -- shutdown
+    def close(self) -> None:
+        """Stop recording and finish the bag (idempotent; the demo and destroy_node call it)."""
+        if self._closed:
+            return
+        self._closed = True
+        for timer in (self._discovery_timer, self._flush_timer):
+            self.destroy_timer(timer)
+        for sub in self._subs.values():
+            self.destroy_subscription(sub)
+        try:
+            self.writer.close()
+        except BagError as exc:
+            self._on_write_error(exc)
+        total = self.writer.message_count
+        msg = f"bag {self.bag_path} closed: {total} messages on {len(self.writer.topics)} topics"
+        if self.error:
+            self.get_logger().error(f"{msg}; {self.error}")
+        else:
+            self.get_logger().info(msg)
+
+    def destroy_node(self):
+        self.close()
+        return super().destroy_node()
+
+
+def main(args=None):
+    sys.exit(run_node(RecorderNode, args))
+
+
+if __name__ == "__main__":
+    main()

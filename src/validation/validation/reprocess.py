@@ -1,0 +1,124 @@
+"""``ros2 run validation reprocess RAW_BAG OUT_BAG``: rerun the graph offline on a recorded session.
+
+From ``<segment>/imu/data_raw`` (and, with ``--use-recorded-calibration``, the recorded
+``<segment>/calibration``) to ``<segment>/calibration``, ``<segment>/imu/data`` and
+``joint_angles``, written to a new bag by the cores the nodes use
+(:mod:`validation.pipeline`).  Calibration windows are seconds from the first raw
+sample; when not given they are found as the calibration node finds them.
+
+Bad input (missing/corrupt/truncated bag, missing topics, foreign types, windows
+outside the data, a refused calibration) prints one line naming the file and the
+problem on stderr and exits with code 2.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from validation.pipeline import PipelineConfig, PipelineError, load_parameters_file, run_pipeline
+
+
+def parse_window(text: str):
+    """``START:END`` or ``NAME=START:END`` (seconds) → (name or None, (start, end))."""
+    name, sep, rest = text.partition("=")
+    if not sep:
+        name, rest = None, text
+    a, sep, b = rest.partition(":")
+    try:
+        start, end = float(a), float(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"window {text!r} is not [NAME=]START:END in seconds") from None
+    if not sep or not end > start:
+        raise argparse.ArgumentTypeError(f"window {text!r}: END must be greater than START")
+    return name, (start, end)
+
+
+class ProgressBar:
+    """A one-line progress bar on stderr (only when stderr is a terminal or forced)."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self._last = 0.0
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if fraction < 1.0 and now - self._last < 0.2:
+            return
+        self._last = now
+        width = 30
+        filled = int(round(width * min(1.0, max(0.0, fraction))))
+        sys.stderr.write(f"\r{stage:<13} [{'#' * filled}{'.' * (width - filled)}] {fraction * 100:5.1f}%")
+        if fraction >= 1.0:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="ros2 run validation reprocess", description=__doc__.split("\n\n")[0])
+    ap.add_argument("raw_bag", help="recorded session bag (needs <segment>/imu/data_raw)")
+    ap.add_argument("out_bag", help="new bag to write (must not exist)")
+    ap.add_argument("--static", type=parse_window, metavar="START:END",
+                    help="static posture window (s from the first raw sample)")
+    ap.add_argument("--functional", type=parse_window, action="append", default=[], metavar="[PHASE=]START:END",
+                    help="functional movement window; PHASE (abduction_r, abduction_l, trunk_bow) is needed "
+                         "when the segments need several; repeatable")
+    ap.add_argument("--static-end", type=parse_window, metavar="START:END", help="final still window")
+    ap.add_argument("--sensor-calibration", metavar="DIR",
+                    help="directory of per-board sensor calibration YAML files to apply to the raw samples "
+                         "(assumes they were recorded uncalibrated)")
+    ap.add_argument("--params-file", metavar="YAML", help="ROS 2 parameters file as the nodes take it")
+    ap.add_argument("--segments", nargs="+", help="segments to process (default: all with imu/data_raw)")
+    ap.add_argument("--csv", metavar="FILE", help="also write joint angles as CSV (stamp s, then radians)")
+    ap.add_argument("--use-recorded-calibration", action="store_true",
+                    help="use the calibration recorded in the bag (reproduces the live joint_angles)")
+    ap.add_argument("--jobs", type=int, default=1, help="processes for the per-segment filters (default 1)")
+    ap.add_argument("--no-raw-copy", action="store_true", help="do not copy imu/data_raw into the output")
+    ap.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
+                    help="progress bar on stderr (auto: when stderr is a terminal)")
+    return ap
+
+
+def main(args=None):
+    opts = build_parser().parse_args(args if args is not None else sys.argv[1:])
+    config = PipelineConfig()
+    try:
+        if opts.params_file:
+            load_parameters_file(opts.params_file, config)
+        if opts.segments:
+            config.segments = tuple(opts.segments)
+        if opts.static:
+            config.windows["static"] = opts.static[1]
+        for name, win in opts.functional:
+            config.windows[name or "functional"] = win
+        if opts.static_end:
+            config.windows["static_end"] = opts.static_end[1]
+        if opts.use_recorded_calibration and config.windows:
+            raise PipelineError("--use-recorded-calibration and calibration windows exclude each other")
+        if opts.jobs < 1:
+            raise PipelineError(f"--jobs must be >= 1, got {opts.jobs}")
+        config.use_recorded_calibration = opts.use_recorded_calibration
+        config.sensor_calibration_dir = opts.sensor_calibration
+        config.jobs = opts.jobs
+        config.copy_raw = not opts.no_raw_copy
+        bar = ProgressBar(opts.progress == "always" or (opts.progress == "auto" and sys.stderr.isatty()))
+        res = run_pipeline(opts.raw_bag, opts.out_bag, config, csv_path=opts.csv, progress=bar)
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print(f"error: interrupted; {opts.out_bag} is incomplete", file=sys.stderr)
+        sys.exit(130)
+    n_valid = int((res.joint_angles.positions == res.joint_angles.positions).all(axis=1).sum())
+    print(f"{opts.out_bag}: {len(res.joint_angles.stamps_ns)} joint-angle instants ({n_valid} all valid) from "
+          f"{res.raw_samples} raw samples of {', '.join(res.segments)}; calibration {res.calibration.source}; "
+          f"{res.session_span_s:.1f} s of session in {sum(res.seconds.values()):.1f} s "
+          f"({res.realtime_factor:.0f}x real time)")
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()
