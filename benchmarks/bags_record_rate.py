@@ -29,7 +29,7 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Imu
 
 from imu_driver.ros_common import IMU_QOS
-from validation.bagio import BagReader, header_stamp_ns
+from validation.bagio import BagReader
 
 N_TOPICS = 7
 

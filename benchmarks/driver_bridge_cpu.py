@@ -13,7 +13,6 @@ socketcan the kernel filter drops them before Python.
 import argparse
 import os
 import sys
-import threading
 import time
 import uuid
 

@@ -8,8 +8,9 @@ CC BY 4.0); the directory's README gives the fields and the error measure. Per t
 inclination error ``2·acos(sqrt(e_w² + e_z²))`` of ``e = q_est ⊗ q_opt⁻¹`` (both sensor → a
 z-up world; the heading of the 6D estimate is arbitrary and drops out) is RMS-averaged over
 the ``movement`` samples with a valid optical reference. All filters run causally on the
-full trial from its first sample, in one process; µs/sample is wall time of the filter
-loop divided by the number of samples (one core, shared machine: indicative).
+full trial from its first sample, in one process; µs/sample is the CPU time of the filter
+loop divided by the number of samples: process CPU time, so other load on the machine
+inflates it less than wall time would (still indicative on a shared machine).
 """
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ from imu_driver.rotations import inclination_heading_error_deg, rotation_from_wx
 # MPU-6050 datasheet defaults in "ekf (defaults)").
 BROAD_RANGES = dict(gyro_range=np.radians(2000.0), accel_range=16 * 9.80665)
 # Tuned on these twelve trials (see tune_ekf_broad.py for the search and its table).
-TUNED = dict(BROAD_RANGES)
+TUNED = dict(BROAD_RANGES, norm_gain=0.0)
 
 
 def load_trial(path):
@@ -131,9 +132,9 @@ def main(argv=None):
         trial = load_trial(path)
         names.append(trial["name"])
         for m in methods:
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             q = METHODS[m][1](trial)
-            cost[m][0] += time.perf_counter() - t0
+            cost[m][0] += time.process_time() - t0
             cost[m][1] += len(q)
             rmse[m].append(inclination_rmse_deg(trial, q))
         print(f"  {trial['name']}: " + ", ".join(f"{m} {rmse[m][-1]:.2f}" for m in methods), file=sys.stderr)

@@ -10,7 +10,11 @@ sample of an instant to the receipt of that instant's JointState (same clock).
 mode) is the node process's CPU time per wall second: its cost independent of the
 machine's load; "load" is the 1-min load average at the end of the case (2 cores).
 
-Usage: python benchmarks/joint_angles_latency.py [--seconds 3] [--profile]
+With ``--missing`` the last segment stops half-way and the table gives the time from
+the publish of the first instant without it to its NaN JointState and to the first
+ERROR diagnostic (the issue asks for both within two sample periods).
+
+Usage: python benchmarks/joint_angles_latency.py [--seconds 3] [--profile] [--missing]
 Needs `. scripts/env.sh` and ROS_DOMAIN_ID set (DDS stays on loopback).
 """
 from __future__ import annotations
@@ -56,6 +60,8 @@ class Source(Node):
         self.t0_ns = 1_700_000_000_000_000_000
         self.start_wall = None
         self.timer = None
+        self.silent_index = -1   # --missing: this segment stops at instant silent_from
+        self.silent_from = 0
 
     def begin(self):
         self.start_wall = time.monotonic()
@@ -66,7 +72,9 @@ class Source(Node):
         due = int((time.monotonic() - self.start_wall) * self.rate) + 1
         while self.k < min(due, self.n):
             t_ns = self.t0_ns + int(round(self.k * 1e9 / self.rate))
-            for pub, rot in zip(self.pubs, self.rots):
+            for i, (pub, rot) in enumerate(zip(self.pubs, self.rots)):
+                if i == self.silent_index and self.k >= self.silent_from:
+                    continue
                 msg = Imu()
                 ns_to_stamp(t_ns, msg.header.stamp)
                 msg.header.frame_id = "world"
@@ -81,12 +89,23 @@ class Sink(Node):
         super().__init__("latency_sink", **kwargs)
         self.recv = {}
         self.nan = 0
+        self.nan_instants = []      # (stamp ns, receive time) of instants with a NaN joint
+        self.diag_errors = []       # (receive time, status name, message) of ERROR statuses
         self.create_subscription(JointState, "joint_angles", self._on, JOINT_ANGLES_QOS)
+        from diagnostic_msgs.msg import DiagnosticArray
+        from imu_driver.ros_common import DIAGNOSTICS_QOS
+        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, DIAGNOSTICS_QOS)
 
     def _on(self, msg):
-        self.recv[stamp_to_ns(msg.header.stamp)] = time.monotonic()
+        now = time.monotonic()
+        self.recv[stamp_to_ns(msg.header.stamp)] = now
         if any(math.isnan(p) for p in msg.position):
             self.nan += 1
+            self.nan_instants.append((stamp_to_ns(msg.header.stamp), now))
+
+    def _on_diag(self, msg):
+        now = time.monotonic()
+        self.diag_errors += [(now, st.name, st.message) for st in msg.status if st.level == b"\x02"]
 
 
 def _process_cpu_s(pid):
@@ -105,7 +124,7 @@ def _wait_discovery(source, sink, timeout=20.0):
     return False
 
 
-def run_case(n_segments, rate, mode, seconds, profile=False):
+def run_case(n_segments, rate, mode, seconds, profile=False, missing=False, profile_node=None):
     segments = RIGHT_LEG_SEGMENTS if n_segments == 4 else SEGMENTS
     ctx = Context()
     rclpy.init(context=ctx)
@@ -123,10 +142,14 @@ def run_case(n_segments, rate, mode, seconds, profile=False):
             Parameter("sync_tolerance_s", value=min(0.002, 0.45 * period))])
         nodes.append(ja)
     else:
-        proc = subprocess.Popen([sys.executable, "-m", "joint_angles.joint_angle_node", "--ros-args"] + params,
+        prof_args = ["-m", "cProfile", "-o", profile_node] if profile_node else []
+        proc = subprocess.Popen([sys.executable] + prof_args + ["-m", "joint_angles.joint_angle_node", "--ros-args"] + params,
                                 env=dict(os.environ), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     n_instants = int(seconds * rate)
     source = Source(segments, rate, n_instants, context=ctx)
+    if missing:
+        source.silent_index = len(segments) - 1          # the last foot stops half-way
+        source.silent_from = n_instants // 2
     sink = Sink(context=ctx)
     nodes += [source, sink]
     for n in nodes:
@@ -170,14 +193,27 @@ def run_case(n_segments, rate, mode, seconds, profile=False):
                   p99=np.percentile(lat, 99) if len(lat) else math.nan,
                   max=lat.max() if len(lat) else math.nan, discovered=ok, cpu=cpu_share,
                   load=os.getloadavg()[0])
+    if missing:
+        t_stop = source.t0_ns + int(round(source.silent_from * 1e9 / rate))
+        t_pub = source.sent_wall.get(t_stop)
+        silent = segments[source.silent_index]
+        nan_at_stop = [w for t, w in sink.nan_instants if t == t_stop]
+        result["nan_after_ms"] = (nan_at_stop[0] - t_pub) * 1e3 if nan_at_stop and t_pub else math.nan
+        diag = [w for w, name, message in sink.diag_errors if t_pub and w > t_pub and silent in message]
+        result["diag_after_ms"] = (diag[0] - t_pub) * 1e3 if diag else math.nan
+        result["period_ms"] = 1e3 / rate
     for n in nodes:
         ex.remove_node(n)
         n.destroy_node()
     ex.shutdown()
     ctx.try_shutdown()
     if proc is not None:
-        proc.terminate()
-        proc.wait(timeout=5)
+        proc.send_signal(2)  # SIGINT: the node shuts down cleanly (and a profile is written)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
     if prof:
         s = io.StringIO()
         pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(18)
@@ -192,13 +228,30 @@ def main():
     ap.add_argument("--rates", default="100,200,500")
     ap.add_argument("--segments", default="4,7")
     ap.add_argument("--modes", default="composed,separate")
+    ap.add_argument("--missing", action="store_true",
+                    help="stop the last segment half-way: time to its NaN JointState and ERROR diagnostic")
     args = ap.parse_args()
     if "ROS_DOMAIN_ID" not in os.environ:
         print("set ROS_DOMAIN_ID first", file=sys.stderr)
         return 2
+    if args.missing:
+        print(f"{'segs':>4} {'rate':>5} {'mode':>9} {'period ms':>9} {'NaN after ms':>12} {'diag after ms':>13} "
+              f"{'load':>5}")
+        for mode in args.modes.split(","):
+            for nseg in (int(s) for s in args.segments.split(",")):
+                for rate in (float(r) for r in args.rates.split(",")):
+                    r = run_case(nseg, rate, mode, args.seconds, missing=True)
+                    print(f"{nseg:>4} {rate:>5.0f} {mode:>9} {r['period_ms']:>9.1f} {r['nan_after_ms']:>12.1f} "
+                          f"{r['diag_after_ms']:>13.1f} {r['load']:>5.1f}", flush=True)
+        return 0
     if args.profile:
         r = run_case(7, 200.0, "composed", args.seconds, profile=True)
         print(r["profile"])
+        out = "/tmp/joint_angle_node.prof"
+        run_case(7, 200.0, "separate", args.seconds, profile_node=out)
+        if os.path.exists(out):
+            print("# the node in its own process (7 segments, 200 Hz, includes start-up):")
+            pstats.Stats(out).sort_stats("tottime").print_stats(14)
         print(f"p50 {r['p50']:.2f} ms p99 {r['p99']:.2f} ms max {r['max']:.2f} ms dropped {r['dropped']:.1%}")
         return 0
     print(f"{'segs':>4} {'rate':>5} {'mode':>9} {'sent':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "

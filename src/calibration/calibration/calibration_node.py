@@ -43,6 +43,8 @@ MODES = ("automatic", "manual")
 # A phase window in which a sensor delivered fewer than this share of the expected samples
 # is refused as "sensor missing from the phase" (dropouts of a few frames are tolerated).
 MIN_COVERAGE = 0.9
+# Without a static posture found, only this much recent data is kept (s).
+NO_STATIC_KEEP_S = 30.0
 # A sensor whose newest sample is this much older than the newest of any sensor is silent.
 SILENT_S = 2.0
 
@@ -230,6 +232,15 @@ class CalibrationNode(Node):
         except CalibrationError as exc:
             self._set_message(f"cannot scan the data: {exc}")
             return
+        # Keep the buffers to the protocol in progress: from just before the static posture,
+        # or the last NO_STATIC_KEEP_S while none is found (so scans stay cheap while the
+        # subject walks around before calibrating).
+        if "static" in found:
+            keep_from = int(stamps[found["static"][0]]) - 1_000_000_000
+        else:
+            keep_from = int(stamps[-1]) - int(NO_STATIC_KEEP_S * 1e9)
+        for b in self._buffers.values():
+            b.trim_before(keep_from)
         if list(found) != list(self._found) or nxt != self._next_phase:
             for name in found:
                 if name not in self._found:

@@ -46,6 +46,7 @@ __all__ = ["EkfParameters", "OrientationEkf", "run_filter", "SampleStatus", "Res
 
 _DEG = math.pi / 180.0
 _G0 = 9.80665  # standard gravity: the datasheet's "g"
+_MIN_DT_S = 1e-6  # stamps closer than this are duplicates, not a 1 MHz sample rate
 
 
 # --- quaternion arithmetic, w,x,y,z (core order of imu_driver.rotations) -----------------
@@ -125,19 +126,20 @@ class EkfParameters:
     gyro_noise_density: float = 0.005 * _DEG          # rad/s/√Hz
     accel_noise_density: float = 400e-6 * _G0          # m/s²/√Hz
     gyro_bias_instability: float = 2e-5                 # rad/s/√s
-    gyro_scale_error: float = 0.01                      # relative
+    gyro_scale_error: float = 0.0                       # relative
     body_accel_std_mps2: float = 0.0                    # m/s²
-    norm_gain: float = 2.0                              # 1
-    lever_arm_m: float = 0.3                            # m
+    norm_gain: float = 1.0                              # 1
+    lever_arm_m: float = 0.0                            # m
     gravity_mps2: float = _G0                           # m/s²
-    accel_lowpass_tau_s: float = 3.0                    # s: 0 disables the inertial low-pass
+    accel_lowpass_tau_s: float = 1.5                    # s: 0 disables the inertial low-pass
     initial_bias_std: float = 0.5 * _DEG               # rad/s, when not initialised at rest
     initial_tilt_std: float = 5.0 * _DEG               # rad, after the still initialisation
     # Rest detection (VQF-like bounds; a still body on a table or a standing subject).
     rest_gyro_deviation: float = 2.0 * _DEG             # rad/s, max |ω − mean ω| at rest
     rest_accel_deviation: float = 0.5                   # m/s², max |a − mean a| at rest
     rest_min_duration_s: float = 1.0                    # s
-    rest_max_rate: float = 3.0 * _DEG                   # rad/s, max |ω − b| at rest (a slow turn is no rest)
+    rest_max_rate: float = 3.0 * _DEG                   # rad/s, max measured |ω| at rest (a slow turn is no rest)
+    bias_clip: float = 3.0 * _DEG                       # rad/s: |bias| bound (calibrated sensor)
     rest_bias_update: bool = True
     init_duration_s: float = 0.5                        # s of rest averaged for the start
     init_timeout_s: float = 5.0                         # s: start anyway (flagged) after this
@@ -181,9 +183,9 @@ class SampleStatus:
 class RestDetector:
     """Rest = gyro and accelerometer stay within fixed bounds of their running mean.
 
-    ``update(dt, gyro, accel, bias) -> bool`` (rad/s, m/s², sensor frame); the running means
+    ``update(dt, gyro, accel) -> bool`` (rad/s, m/s², sensor frame); the running means
     (``mean_gyro``, ``mean_accel``) are over the current rest window. A constant rotation
-    has a small deviation too, so the bias-corrected rate must also stay below ``max_rate``.
+    has a small deviation too, so the measured rate must also stay below ``max_rate``.
     """
 
     def __init__(self, gyro_deviation: float, accel_deviation: float, min_duration_s: float,
@@ -208,9 +210,10 @@ class RestDetector:
     def mean_accel(self):
         return self._sum_accel / max(self.count, 1)
 
-    def update(self, dt: float, gyro: np.ndarray, accel: np.ndarray, bias=None) -> bool:
-        rate = gyro if bias is None else gyro - bias
-        if float(rate @ rate) > self.max_rate * self.max_rate:
+    def update(self, dt: float, gyro: np.ndarray, accel: np.ndarray) -> bool:
+        # The raw rate, not the bias-corrected one: a wandering bias estimate must not be able
+        # to declare a slow turn "rest" and then learn the turn as bias (positive feedback).
+        if float(gyro @ gyro) > self.max_rate * self.max_rate:
             self.reset()
             return False
         if self.count:
@@ -327,7 +330,8 @@ class OrientationEkf:
         t_s = float(t_s)
         if not (math.isfinite(t_s) and np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
             return self._reject(SampleStatus.NON_FINITE, "non_finite")
-        if self.last_t is not None and t_s <= self.last_t:
+        if self.last_t is not None and t_s <= self.last_t + _MIN_DT_S:
+            # Older, repeated or (within 1 µs) duplicated stamp.
             return self._reject(SampleStatus.OUT_OF_ORDER, "out_of_order")
 
         gyro_sat = p.gyro_range > 0 and np.max(np.abs(gyro)) >= p.saturation_fraction * p.gyro_range
@@ -352,7 +356,7 @@ class OrientationEkf:
             self.counts["gyro_saturated"] += 1
             status = SampleStatus.GYRO_SATURATED
         self.at_rest = (not gap and not gyro_sat and not accel_sat
-                        and self._rest.update(dt, gyro, accel, self.bias))
+                        and self._rest.update(dt, gyro, accel))
         if gap or gyro_sat or accel_sat:
             self._rest.reset()
         if gap:
@@ -475,15 +479,18 @@ class OrientationEkf:
         jac[:, 3:] = np.eye(3)
         # At rest ω_true = 0, so the gyro reads bias + white noise (per-sample variance).
         var = p.gyro_noise_density ** 2 * 0.5 * rate + (0.01 * _DEG) ** 2
-        self._kalman_update(gyro - self.bias, jac, var)
+        # Heading stays the gyro's business here too: through the attitude-bias correlation the
+        # per-sample gyro noise would otherwise random-walk the unobservable heading.
+        self._kalman_update(gyro - self.bias, jac, var, heading_axis=gravity_direction_in_sensor(self.q))
 
     def _kalman_update(self, innovation: np.ndarray, jac: np.ndarray, var: float, heading_axis=None):
         """Error-state update with the Joseph form (valid for any gain: P stays SPD).
 
         With ``heading_axis`` (world up in the sensor frame) the attitude part of the gain
-        is projected off that axis: gravity carries no heading information, and through
-        the (large, unobservable) heading variance the accelerometer's noise would
-        otherwise random-walk the heading.
+        is projected off that axis: neither gravity nor the rest pseudo-measurement carries
+        heading information, and through the large, unobservable heading variance and its
+        correlations their noise would otherwise random-walk the heading (measured: ~1° in
+        60 s at rest without the projection, < 0.1° with it).
         """
         p_ht = self.P @ jac.T
         s = jac @ p_ht
@@ -499,12 +506,17 @@ class OrientationEkf:
         dx = k @ innovation
         self.q = quat_multiply(self.q, quat_from_rotvec(dx[:3]))
         self.q /= math.sqrt(float(self.q @ self.q))
-        self.bias = self.bias + dx[3:]
+        # A calibrated gyro's bias is small; an estimate beyond that is the filter fooling itself.
+        self.bias = np.clip(self.bias + dx[3:], -self.params.bias_clip, self.params.bias_clip)
 
     def _track_rate(self, dt: float):
         """Sample rate (Hz) from the stamps, smoothed: per-sample noise variances depend on it."""
-        if 0.0 < dt <= self.params.max_dt_s:
-            self.rate_hz = 1.0 / dt if self.rate_hz is None else 0.99 * self.rate_hz + 0.01 / dt
+        if not 0.0 < dt <= self.params.max_dt_s:
+            return
+        if self.rate_hz is None:
+            self.rate_hz = 1.0 / dt
+        elif 0.2 < dt * self.rate_hz < 5.0:  # one odd interval (jitter, a dropped sample) is no new rate
+            self.rate_hz = 0.99 * self.rate_hz + 0.01 / dt
 
     def _estimate_rate(self) -> float:
         return self.rate_hz if self.rate_hz is not None else 100.0

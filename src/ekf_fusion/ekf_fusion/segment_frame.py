@@ -80,12 +80,14 @@ class OrientationHistory:
 class SegmentFrame:
     """Heading offset and ``q_world_segment`` for one calibrated sensor.
 
-    ``segment_from_sensor``: Rotation ``q_segment_sensor``; ``reference_time`` s (same clock
+    ``segment_from_sensor``: ``q_segment_sensor`` (Rotation or (4,) w,x,y,z); ``reference_time`` s (same clock
     as the sample stamps). Call :meth:`resolve` once the history can answer, then
     :meth:`world_from_segment` per estimate.
     """
 
-    def __init__(self, segment_from_sensor: Rotation, reference_time: float):
+    def __init__(self, segment_from_sensor, reference_time: float):
+        if not isinstance(segment_from_sensor, Rotation):  # (4,) w,x,y,z
+            segment_from_sensor = rotation_from_wxyz(np.asarray(segment_from_sensor, dtype=float))
         self.segment_from_sensor = segment_from_sensor
         self.sensor_from_segment = segment_from_sensor.inv()
         self.reference_time = float(reference_time)

@@ -108,10 +108,13 @@ def test_bad_input_is_rejected_and_counted():
     ekf.update(t[201], gyro[201], accel[201])
     assert ekf.counts["out_of_order"] == 2
     # Gap of 3 s with a wild rate at its end: not integrated, counted, covariance grows.
-    p_before = np.trace(ekf.covariance[:3, :3])
+    def tilt_variance():  # attitude variance about the two horizontal axes (rad²)
+        cov = ekf.attitude_covariance_world()
+        return cov[0, 0] + cov[1, 1]
+    p_before = tilt_variance()
     q = ekf.update(t[201] + 3.0, [5.0, 5.0, 5.0], accel[202])
     assert ekf.status == SampleStatus.GAP and ekf.counts["gap"] == 1
-    assert np.trace(ekf.covariance[:3, :3]) > 100 * p_before
+    assert tilt_variance() > 100 * p_before
     assert inclination_deg(q, tilt) < 1.0
     # Saturated gyro and accelerometer samples: flagged, no divergence.
     t2 = t[201] + 3.0 + np.arange(1, 300) / 100.0
@@ -136,7 +139,7 @@ def test_run_filter_is_the_same_loop_as_update():
 
 
 def test_accelerometer_is_trusted_less_under_linear_acceleration():
-    ekf = OrientationEkf(EkfParameters(body_accel_std_mps2=0.0))
+    ekf = OrientationEkf(EkfParameters(body_accel_std_mps2=0.0, norm_gain=1.0, lever_arm_m=0.3))
     ekf.bias = np.zeros(3)
     still = ekf.accel_variance(np.zeros(3), np.array([0.0, 0.0, G]), 100.0)
     trust_still = ekf.accel_trust

@@ -63,14 +63,15 @@ class SampleClock:
     ``max_slew_s``, so corrections never show up as interval jitter (a 5 ms start-up
     error is gone in ~2 s with interval deviations ≤ 50 µs). Until the first fit
     (acquisition, ~2 windows) the limits are ``acquire_slew_s``/``acquire_gain``, so a
-    late first frame does not bias the first seconds. A jump larger than
-    ``step_threshold_s`` (host clock step, rig restart) is applied at once and
-    counted in ``steps``.
+    late first frame does not bias the first seconds. Receive times earlier than the
+    envelope by more than ``step_threshold_s``, or ``step_windows`` consecutive windows
+    later than it (a shorter late stretch is a receive backlog and left out), restart
+    the fit; the stamp then jumps at once and ``steps`` counts it.
     """
 
     def __init__(self, nominal_period_s: float, window_s: float = 0.5, history_windows: int = 40,
                  max_slew_s: float = 50e-6, slew_gain: float = 0.02, step_threshold_s: float = 0.05,
-                 acquire_slew_s: float = 500e-6, acquire_gain: float = 0.2):
+                 acquire_slew_s: float = 500e-6, acquire_gain: float = 0.2, step_windows: int = 3):
         self.nominal_period_s = nominal_period_s
         self.window_s = window_s
         self.history_windows = history_windows
@@ -78,6 +79,7 @@ class SampleClock:
         self.slew_gain = slew_gain
         self.acquire_slew_s = acquire_slew_s
         self.acquire_gain = acquire_gain
+        self.step_windows = step_windows
         self.step_threshold_s = step_threshold_s
         self.steps = 0
         self.reset()
@@ -89,6 +91,7 @@ class SampleClock:
         self._points_t: list = []
         self._win_start_k = None
         self._win_min = None            # (k, t) earliest in the current window
+        self._late_windows = 0
         self._a = None
         self._p = self.nominal_period_s
         self._last_k = None
@@ -125,10 +128,16 @@ class SampleClock:
         if (k - self._win_start_k) * self.nominal_period_s >= self.window_s:
             wk, wt = self._win_min
             if wt - (self._a + self._p * wk) > self.step_threshold_s:
-                # A whole window later than the envelope: clock stepped forward (or the rig
-                # paused); the old history no longer describes the mapping.
+                # A whole window later than the envelope: a receive backlog (host busy) or
+                # the host clock stepped forward. Only a lasting shift is a step; a backlog
+                # window is left out of the fit (it would bias the slope).
+                self._late_windows += 1
+                if self._late_windows < self.step_windows:
+                    self._win_start_k, self._win_min = k, None
+                    return
                 self._restart_fit()
                 self._a = wt - self._p * wk
+            self._late_windows = 0
             self._points_k.append(self._win_min[0])
             self._points_t.append(self._win_min[1])
             del self._points_k[:-self.history_windows]

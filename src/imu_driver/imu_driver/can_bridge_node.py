@@ -31,8 +31,12 @@ from imu_driver.sensor_calibration import CalibrationFileError, load_sensor_cali
 # Counters whose increase within one diagnostics period makes the status WARN.
 _WARN_COUNTERS = ("dropped_samples", "duplicates", "out_of_order", "malformed_frames", "unknown_ids",
                   "orphan_accel", "orphan_gyro", "saturated_samples")
-# Plausible host-epoch frame timestamps are within this of time.time().
-_TIMESTAMP_PLAUSIBLE_S = 1.0
+# A frame timestamp is host epoch time if it is at most this much older than now (a
+# backlog in the receive queue is fine: then it is better than the read time) and not
+# in the future; adapters' hardware clocks (seconds since power-up) are far outside.
+_TIMESTAMP_MAX_AGE_S = 60.0
+_TIMESTAMP_MAX_AHEAD_S = 0.5
+_IMPLAUSIBLE_BEFORE_FALLBACK = 20
 
 
 class CanBridgeNode(Node):
@@ -112,6 +116,7 @@ class CanBridgeNode(Node):
         self.error_frames = 0
         self._prev_error_frames = 0
         self._use_frame_ts = self.timestamp_source == "auto"
+        self._implausible_ts = 0
         self._prev_counters = dict(self.stream.counters)
         self._prev_diag_time = time.monotonic()
         self._warn_times: dict = {}
@@ -185,11 +190,14 @@ class CanBridgeNode(Node):
         now = time.time()
         if self._use_frame_ts:
             ts = msg.timestamp
-            if ts and abs(ts - now) < _TIMESTAMP_PLAUSIBLE_S:
+            if ts and now - _TIMESTAMP_MAX_AGE_S < ts < now + _TIMESTAMP_MAX_AHEAD_S:
+                self._implausible_ts = 0
                 return ts
-            self._use_frame_ts = False
-            self.timestamp_source = "receive"
-            self.get_logger().warning(f"frame timestamps ({ts:.3f}) are not host epoch time; using receive time")
+            self._implausible_ts += 1
+            if self._implausible_ts >= _IMPLAUSIBLE_BEFORE_FALLBACK:
+                self._use_frame_ts = False
+                self.get_logger().warning(f"frame timestamps (last {ts:.3f}, now {now:.3f}) are not host epoch "
+                                          "time; using the time frames are read")
         return now
 
     def _on_frame(self, msg):

@@ -15,7 +15,6 @@ receive jitter, and exact one-shot faults via :meth:`SimulatedRig.inject`.
 """
 from __future__ import annotations
 
-import math
 import random
 import threading
 import time
@@ -140,6 +139,8 @@ class SimulatedRig:
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._silent_until: dict = {}
+        self._sensor_failed_until: dict = {}
+        self._i2c_errors: dict = dict.fromkeys(board_ids, 0)
         self._injections: list = []        # [kind, segment]
         self._held: list = []              # frames held back by 'swap'
         self.t0_s = None
@@ -178,6 +179,13 @@ class SimulatedRig:
         with self._lock:
             self._silent_until[segment] = time.monotonic() + duration_s
 
+    def fail_sensor(self, segment: str, duration_s: float) -> None:
+        """The MPU-6050 of ``segment`` stops answering for ``duration_s``: like the firmware,
+        the board keeps its heartbeat (sensor-OK flag cleared, I2C errors counting) and
+        sends no samples."""
+        with self._lock:
+            self._sensor_failed_until[segment] = time.monotonic() + duration_s
+
     def bus_off(self, duration_s: float) -> int:
         """Virtual interface only: every other bus on the channel goes down for ``duration_s``."""
         if self.interface != "virtual":
@@ -211,11 +219,11 @@ class SimulatedRig:
         self._tx(codec.config_id(b), codec.encode_config(self.accel_range_g, self.gyro_range_dps,
                                                           int(round(self.rate_hz)), self.dlpf, flags))
 
-    def _board_status(self, seg, sync_seen=True):
-        flags = codec.ST_IMU_OK | (codec.ST_SYNC_SEEN if sync_seen else 0)
+    def _board_status(self, seg, sync_seen=True, sensor_ok=True):
+        flags = (codec.ST_IMU_OK if sensor_ok else 0) | (codec.ST_SYNC_SEEN if sync_seen else 0)
         self._tx(codec.status_id(self.board_ids[seg]),
                  codec.encode_status(fw.FW_MAJOR, fw.FW_MINOR, self.accel_range_g, self.gyro_range_dps,
-                                     flags, int(round(self.rate_hz)), 0, self.send_errors))
+                                     flags, int(round(self.rate_hz)), self._i2c_errors[seg], self.send_errors))
 
     def _corrupt(self, board, seq):
         choice = self._rng.randrange(4)
@@ -285,6 +293,7 @@ class SimulatedRig:
                 counter = (self.counter_start + k) & codec.SYNC_COUNTER_MASK
                 with self._lock:
                     silent = {s for s, until in self._silent_until.items() if now < until}
+                    failed = {s for s, until in self._sensor_failed_until.items() if now < until}
                     injections = {}
                     rest = []
                     for kind, seg in self._injections:
@@ -303,6 +312,9 @@ class SimulatedRig:
                 for seg in self.segments:
                     if seg in silent or master_silent:   # followers sample only on SYNC
                         continue
+                    if seg in failed:                    # I2C read failed: no frames, counted
+                        self._i2c_errors[seg] += 1
+                        continue
                     frames = self._sample_frames(seg, k % n, counter, injections.get(seg))
                     if injections.get(seg) == "swap":
                         self._held.extend(frames)   # sent after the next sample's frames
@@ -316,7 +328,7 @@ class SimulatedRig:
                     if seg in silent:
                         continue
                     if (k + i) % status_every == status_every - 1:
-                        self._board_status(seg, sync_seen=not master_silent or i == 0)
+                        self._board_status(seg, sync_seen=not master_silent or i == 0, sensor_ok=seg not in failed)
                     if (k + i) % config_every == config_every // 2:
                         self._board_config(seg)
                 k += 1

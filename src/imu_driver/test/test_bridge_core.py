@@ -162,6 +162,18 @@ def test_clock_steps_on_large_jump():
     assert clock.steps == 1 and s == pytest.approx(7.0 + 0.01 * 399, abs=1e-3)
 
 
+def test_clock_ignores_a_receive_backlog():
+    clock = SampleClock(0.01)
+    stamps = []
+    for k in range(600):
+        late = 0.3 if 200 <= k < 260 else 0.0005      # host busy for 0.6 s: frames read 300 ms late
+        clock.observe(k, 5.0 + 0.01 * k + late)
+        stamps.append(clock.stamp(k))
+    assert clock.steps == 0
+    assert np.max(np.abs(np.diff(stamps) - 0.01)) < 1e-4
+    assert stamps[-1] == pytest.approx(5.0 + 0.01 * 599 + 0.0005, abs=2e-4)
+
+
 def test_nominal_scales_match_datasheet():
     sa, sg = nominal_scales(2, 250)
     assert sa * 16384 == pytest.approx(G) and math.degrees(sg) * 131 == pytest.approx(1.0)

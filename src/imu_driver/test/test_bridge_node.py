@@ -190,6 +190,25 @@ def test_calibration_file_is_applied(ros, tmp_path):
     assert got[10].angular_velocity.z == pytest.approx(0.2 - 0.05, abs=6e-4)   # synthetic z = 0.1·(i+1)
 
 
+def test_failed_sensor_is_an_error_while_heartbeats_go_on(ros):
+    ctx, executor, add = ros
+    rig, got, diags = _rig_and_bridges(ctx, add, f"t-{uuid.uuid4().hex[:8]}", duration_s=4.0)
+    _spin_for(executor, 0.3)
+    rig.start()
+    try:
+        _spin_for(executor, 1.0)
+        rig.fail_sensor("foot_r", 1.6)
+        _spin_for(executor, 1.5)
+        st, v = _last_status(diags, "foot_r")
+        n_failed = len(got["foot_r"])
+        _spin_for(executor, 1.5)
+    finally:
+        rig.stop()
+    assert st.level == bytes([2]) and "not answering" in st.message, st.message
+    assert int(v["board_i2c_errors"]) >= 30 and int(v["heartbeats"]) >= 2   # STATUS is 1 Hz
+    assert len(got["foot_r"]) > n_failed + 50          # samples again once the sensor answers
+
+
 @pytest.mark.parametrize("overrides,match", [
     ([Parameter("board_id", value=0)], "board_id"),
     ([Parameter("board_id", value=16)], "board_id"),

@@ -95,7 +95,7 @@ def test_gait_curves_are_in_normative_ranges(seed):
         assert 22.0 < hip.max() < 45.0 and -20.0 < hip.min() < 0.0
         assert -28.0 < ankle.min() < -8.0 and 4.0 < ankle.max() < 20.0
         add = np.degrees(ses.joint_angles["hip_adduction_r"][idx])
-        assert 2.0 < add.max() < 15.0 and -15.0 < add.min() < -1.0
+        assert 2.0 < add.max() < 15.0 and -15.0 < add.min() < 2.0 and 6.0 < add.max() - add.min() < 25.0
     cadence = 60.0 * 2.0 / np.mean([idx.size / ses.rate_hz for idx in strides])
     assert 85.0 < cadence < 130.0  # steps per minute
 
@@ -265,10 +265,10 @@ def test_feet_never_go_through_the_ground_and_touch_it_in_stance(session):
         heel = session.position[foot] + session.orientation[foot].apply(sub.heel)
         toe = session.position[foot] + session.orientation[foot].apply(sub.toe)
         low = np.minimum(heel[:, 2], toe[:, 2])
-        assert low.min() > -0.01  # heel pad and sole compress under load: < 1 cm
+        assert low.min() > -0.015  # the smoothed load transfer: < 1.5 cm into heel pad and sole
         lowest.append(low)
     # At every instant one foot is on the ground (within the 3 mm contact softness + pad).
-    assert np.max(np.minimum(*lowest)) < 0.02
+    assert np.max(np.minimum(*lowest)) < 0.025
     # And the swing foot clears it: in mid swing the lowest point is > 1 cm up.
     walk = session.indices(session.phase("walk"))
     assert np.percentile(np.maximum(*lowest)[walk], 90) > 0.01

@@ -228,9 +228,30 @@ class JointAngleEstimator:
         for kind, side, prox, dist in self._chain:
             sigma = self.heading.hip_obs_sigma_rad if kind == "hip" else self.heading.hinge_obs_sigma_rad
             self._filters[dist] = _HeadingFilter(self.heading, sigma)
+        self._signs = self._contract_signs()
         self._last_stamp = None
         self._last_heading = {}   # seg -> heading (rad) of its y axis at the previous sample
         self.counters = {"samples": 0, "non_increasing_stamps": 0, "gaps": 0, "stamp_resets": 0}
+
+    def _contract_signs(self):
+        """Per joint, the contract's angles as signs times those of one reference joint.
+
+        Decomposing every joint with one contract call per instant (instead of one per
+        joint, ~40 us each) needs the joints to differ only in sign, which is checked
+        here against the contract itself on random rotations; if a future contract
+        differs otherwise, ``None`` makes :meth:`update_wxyz` call it per joint.
+        """
+        ref = self._joints[0][:2]
+        probe = Rotation.from_euler("YXZ", np.random.default_rng(0).uniform(-1.0, 1.0, (8, 3)))
+        base = joint_rotation_to_angles(*ref, probe)
+        signs = {}
+        for kind, side, _, _ in self._joints:
+            angles = joint_rotation_to_angles(kind, side, probe)
+            s = np.sign(angles[0] * base[0])
+            if not np.allclose(angles, s * base, atol=1e-12):
+                return None
+            signs[(kind, side)] = s
+        return ref, signs
 
     # --- state -------------------------------------------------------------------------
     def heading_correction(self, segment: str) -> float:
@@ -251,18 +272,20 @@ class JointAngleEstimator:
         return math.sqrt(var)
 
     # --- streaming ---------------------------------------------------------------------
-    def update(self, stamp_s: float, orientations: dict) -> JointSample:
+    def update(self, stamp_s: float, orientations: dict, inclination_sigma: dict | None = None) -> JointSample:
         """Angles at ``stamp_s`` (s) from ``orientations``: segment -> Rotation (or None/absent).
 
         A missing segment or a non-finite/zero quaternion makes the joints that need
         it invalid (NaN, with the reason); the other joints are unaffected.
+        ``inclination_sigma``: optional segment -> 1-sigma inclination error (rad) of that
+        input (e.g. from the fusion's covariance); absent ones use ``orientation_sigma_rad``.
         """
         quats = {}
         for seg, rot in orientations.items():
             quats[seg] = None if rot is None else rotation_to_wxyz(rot)
-        return self.update_wxyz(stamp_s, quats)
+        return self.update_wxyz(stamp_s, quats, inclination_sigma)
 
-    def update_wxyz(self, stamp_s: float, quats_wxyz: dict) -> JointSample:
+    def update_wxyz(self, stamp_s: float, quats_wxyz: dict, inclination_sigma: dict | None = None) -> JointSample:
         """As :meth:`update`, with ``segment -> (4,)`` quaternion w,x,y,z (any norm > 0).
 
         The node's hot path: no scipy Rotation per segment.
@@ -358,17 +381,27 @@ class JointAngleEstimator:
             for kind, side, prox, dist in present:
                 w, x, y, z = corrected[prox]
                 rel.append(_quat_mul((w, -x, -y, -z), corrected[dist]))
-            # One Rotation for all joints; the contract decomposes it (its signs per joint).
+            # One Rotation for all joints, decomposed by the contract (see _contract_signs).
             rel_rot = rotation_from_wxyz(np.array(rel))
-            for i, (kind, side, prox, dist) in enumerate(present):
-                triples[(kind, side)] = joint_rotation_to_angles(kind, side, rel_rot)[i]
-        s_incl2 = 2.0 * self.orientation_sigma_rad ** 2
+            if self._signs is not None:
+                ref, signs = self._signs
+                ref_angles = joint_rotation_to_angles(*ref, rel_rot)
+                for i, (kind, side, prox, dist) in enumerate(present):
+                    triples[(kind, side)] = (ref_angles[i] * signs[(kind, side)]).tolist()
+            else:
+                for i, (kind, side, prox, dist) in enumerate(present):
+                    triples[(kind, side)] = joint_rotation_to_angles(kind, side, rel_rot)[i].tolist()
+        default_var = self.orientation_sigma_rad ** 2
         for j, (name, kind, side, comp, prox, dist) in enumerate(self.layout):
             tri = triples.get((kind, side))
             if tri is None:
                 reasons[j] = "; ".join(bad_reason[s] for s in (prox, dist) if s in bad_reason)
                 continue
             angles[j] = tri[comp]
+            s_incl2 = 0.0
+            for seg in (prox, dist):
+                sig = inclination_sigma.get(seg) if inclination_sigma else None
+                s_incl2 += sig * sig if sig is not None and math.isfinite(sig) and sig >= 0.0 else default_var
             if comp == 0:
                 sigma[j] = math.sqrt(s_incl2)
             else:
@@ -383,11 +416,13 @@ class JointAngleEstimator:
         return JointSample(stamp_s, self.names, angles, sigma, valid, tuple(reasons))
 
     # --- offline -----------------------------------------------------------------------
-    def compute_batch(self, stamps, orientations_arrays: dict) -> BatchResult:
+    def compute_batch(self, stamps, orientations_arrays: dict, inclination_sigma_arrays: dict | None = None
+                      ) -> BatchResult:
         """Loop :meth:`update` over a recording: identical to live, sample for sample.
 
         ``stamps``: ``(N,)`` s. ``orientations_arrays``: segment -> Rotation of N, or
         ``(N, 4)`` w,x,y,z array (NaN rows for samples that never arrived).
+        ``inclination_sigma_arrays``: optional segment -> ``(N,)`` rad (NaN = not given).
         """
         stamps = np.asarray(stamps, dtype=float)
         arrays = {}
@@ -400,7 +435,9 @@ class JointAngleEstimator:
         angles = np.empty((len(stamps), n_j))
         sigma = np.empty((len(stamps), n_j))
         valid = np.empty((len(stamps), n_j), dtype=bool)
+        sigmas = {seg: np.asarray(v, dtype=float) for seg, v in (inclination_sigma_arrays or {}).items()}
         for i, t in enumerate(stamps):
-            sample = self.update_wxyz(t, {seg: arr[i] for seg, arr in arrays.items()})
+            sig = {seg: float(v[i]) for seg, v in sigmas.items()} if sigmas else None
+            sample = self.update_wxyz(t, {seg: arr[i] for seg, arr in arrays.items()}, sig)
             angles[i], sigma[i], valid[i] = sample.angles, sample.sigma, sample.valid
         return BatchResult(stamps, self.names, angles, sigma, valid)

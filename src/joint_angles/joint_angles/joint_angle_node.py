@@ -26,6 +26,7 @@ import sys
 import time
 
 import rclpy  # noqa: F401  (the node needs an rclpy context; run_node initialises it)
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
 
@@ -44,7 +45,7 @@ _STREAMING_WALL_S = 0.5  # a segment is "streaming" if it delivered this recentl
 
 
 class _Instant:
-    __slots__ = ("key_ns", "max_ns", "first_wall", "overdue", "samples", "headers")
+    __slots__ = ("key_ns", "max_ns", "first_wall", "overdue", "samples", "headers", "sigmas")
 
     def __init__(self, key_ns: int, first_wall: float):
         self.key_ns = key_ns   # earliest member stamp
@@ -53,6 +54,7 @@ class _Instant:
         self.overdue = False   # past the deadline at a timer tick: times out at the next one
         self.samples = {}   # seg -> w,x,y,z quaternion
         self.headers = {}   # seg -> (stamp ns, std_msgs/Header)
+        self.sigmas = {}    # seg -> 1-sigma inclination (rad) from orientation_covariance
 
 
 class _SegmentState:
@@ -89,9 +91,16 @@ class JointAngleNode(Node):
                                    "published with that segment's joints NaN (after deadline_s to "
                                    "1.5 x deadline_s); about 1.2 sample periods.",
                                    min_value=0.001, max_value=1.0)
+        self._late_after = declare(
+            self, "late_after_instants", 1,
+            "A segment is late for an instant once every other segment has delivered this many "
+            "newer instants (stamp evidence, robust to a busy CPU and the same in a replay); 0 "
+            "leaves only deadline_s. Raise it when boards' streams jitter by more than a period.",
+            min_value=0, max_value=100)
         sigma_deg = declare(self, "orientation_sigma_deg", 1.0,
-                            "1-sigma inclination error (deg) of each input orientation, for the published "
-                            "uncertainty.", read_only=True, min_value=0.0, max_value=45.0)
+                            "1-sigma inclination error (deg) of an input orientation whose "
+                            "orientation_covariance is unknown (-1), for the published uncertainty.",
+                            read_only=True, min_value=0.0, max_value=45.0)
         heading_on = declare(self, "heading_correction", True,
                              "Correct the relative heading drift between segments (hinge constraint at "
                              "knee and ankle, mean hip rotation at the hip).", read_only=True)
@@ -126,9 +135,14 @@ class JointAngleNode(Node):
         self._diag_dirty = False
 
         self._pub = self.create_publisher(JointState, TOPIC_JOINT_ANGLES, JOINT_ANGLES_QOS)
-        self._subs = [self.create_subscription(Imu, f"{seg}/{TOPIC_IMU}",
-                                               lambda msg, seg=seg: self._on_imu(msg, seg), IMU_QOS)
-                      for seg in self._segments]
+        # Only the incompatible-QoS event per subscription (a useful warning), not rclpy's
+        # default set: every event handler is one more waitable the executor rebuilds its
+        # wait set with on each wake-up, i.e. per message.
+        self._subs = [self.create_subscription(
+            Imu, f"{seg}/{TOPIC_IMU}", lambda msg, seg=seg: self._on_imu(msg, seg), IMU_QOS,
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
+                                                       use_default_callbacks=False))
+            for seg in self._segments]
         self._diag = DiagnosticsPublisher(self, hardware_id="joint_angles", period_s=diag_period)
         for name in self._names:
             self._diag.add_task(name, lambda name=name: self._joint_diag(name))
@@ -143,6 +157,10 @@ class JointAngleNode(Node):
             f"sync tolerance {tol * 1e3:.1f} ms, deadline {self._deadline_s * 1e3:.1f} ms, "
             f"heading correction {'on' if heading_on else 'off'}, NaN above {math.degrees(self._max_sigma):.1f} deg")
 
+    def _on_incompatible_qos(self, event) -> None:
+        self.get_logger().error(f"an imu/data publisher has an incompatible QoS (policy {event.last_policy_kind}); "
+                                f"its samples will not arrive")
+
     # --- parameters ----------------------------------------------------------------------
     def _on_set_parameters(self, params):
         from rcl_interfaces.msg import SetParametersResult
@@ -153,6 +171,8 @@ class JointAngleNode(Node):
                 self.destroy_timer(self._timer)
                 self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
                 self._timer_armed = True
+            elif p.name == "late_after_instants":
+                self._late_after = int(p.value)
             elif p.name == "max_uncertainty_deg":
                 self._max_sigma = math.radians(float(p.value))
         return SetParametersResult(successful=True)
@@ -194,6 +214,12 @@ class JointAngleNode(Node):
         instant = self._instant_for(t_ns, seg, now)
         instant.samples[seg] = q
         instant.headers[seg] = (t_ns, msg.header)
+        cov = msg.orientation_covariance
+        if cov[0] == -1.0:
+            # sensor_msgs/Imu: element 0 = -1 means "no orientation estimate in this message".
+            instant.samples[seg] = (math.nan,) * 4
+        elif cov[0] > 0.0 or cov[4] > 0.0:  # all zeros means "unknown": use the parameter
+            instant.sigmas[seg] = math.sqrt(max(cov[0], cov[4]))  # about world x / y: inclination
         self._flush(now)
         self._arm_timer()
 
@@ -262,7 +288,7 @@ class JointAngleNode(Node):
             waiting = [s for s in self._segments
                        if s not in inst.samples and not self._state[s].absent and self._state[s].newest_ns <= limit]
             if waiting:
-                if not (timeouts and inst.overdue):
+                if not (timeouts and inst.overdue) and not self._others_ahead(inst, waiting):
                     return
                 for s in waiting:
                     st = self._state[s]
@@ -275,11 +301,26 @@ class JointAngleNode(Node):
             self._pending.pop(0)
             self._publish(inst, now)
 
+    def _others_ahead(self, inst: _Instant, waiting) -> bool:
+        """True when the other segments have delivered ``late_after_instants`` newer instants."""
+        if self._late_after <= 0:
+            return False
+        needed = [s for s in self._segments if s not in waiting and not self._state[s].absent]
+        if not needed:
+            return False
+        ahead = 0
+        for other in self._pending[1:]:
+            if all(s in other.samples for s in needed):
+                ahead += 1
+                if ahead >= self._late_after:
+                    return True
+        return False
+
     # --- output --------------------------------------------------------------------------
     def _publish(self, inst: _Instant, now: float) -> None:
         ref = next(s for s in self._segments if s in inst.headers)
         stamp_ns, header = inst.headers[ref]
-        sample = self._estimator.update_wxyz(stamp_ns * 1e-9, inst.samples)
+        sample = self._estimator.update_wxyz(stamp_ns * 1e-9, inst.samples, inst.sigmas)
         if self._last_published_ns is None or inst.key_ns > self._last_published_ns:
             self._last_published_ns = inst.key_ns
         if len(inst.samples) < len(self._segments):

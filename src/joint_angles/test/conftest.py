@@ -83,8 +83,10 @@ class Harness:
             time.sleep(0.02)
         raise AssertionError("DDS discovery between the test and the node did not complete in time")
 
-    def publish(self, seg, stamp_ns, quaternion_rot=None, xyzw=None, frame_id=None):
+    def publish(self, seg, stamp_ns, quaternion_rot=None, xyzw=None, frame_id=None, orientation_cov=None):
         msg = Imu()
+        if orientation_cov is not None:
+            msg.orientation_covariance = [float(v) for v in orientation_cov]
         ns_to_stamp(stamp_ns, msg.header.stamp)
         msg.header.frame_id = frame_id or seg
         if quaternion_rot is not None:

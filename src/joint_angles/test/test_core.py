@@ -206,3 +206,25 @@ def test_clock_jumping_back_restarts_the_stamp_guard():
     est.update(3.01, ori)
     assert est.counters["stamp_resets"] == 1
     assert est.counters["non_increasing_stamps"] == 0
+
+
+def test_equals_the_contract_for_random_postures_of_both_legs():
+    """The one-call decomposition (signs derived from the contract) equals the contract's own."""
+    from imu_driver.contract import joint_angles_from_orientations
+    rots = Rotation.random(7 * 50, random_state=5)
+    ori = {s: rots[i::7] for i, s in enumerate(SEGMENTS)}
+    res = JointAngleEstimator(SEGMENTS, NO_CORRECTION).compute_batch(np.arange(50) * 0.01, ori).as_dict()
+    ref = joint_angles_from_orientations(ori)
+    assert set(res) == set(ref)
+    for name in ref:
+        np.testing.assert_allclose(res[name], ref[name], atol=1e-9, err_msg=name)
+
+
+def test_uncertainty_follows_the_inputs_inclination_sigma():
+    est = JointAngleEstimator(RIGHT_LEG_SEGMENTS, orientation_sigma_rad=1.0 * DEG)
+    ori = chain(Rotation.identity(), [0.3, 0.0, 0.0], [0.4, 0, 0], [0.1, 0, 0])
+    s = est.update(0.0, ori, inclination_sigma={"thigh_r": 3.0 * DEG, "shank_r": 4.0 * DEG, "foot_r": float("nan")})
+    sig = dict(zip(s.names, s.sigma))
+    assert sig["knee_flexion_r"] == pytest.approx(5.0 * DEG)                  # sqrt(3² + 4²)
+    assert sig["ankle_dorsiflexion_r"] == pytest.approx(math.hypot(4.0, 1.0) * DEG)  # NaN -> default
+    assert sig["hip_flexion_r"] == pytest.approx(math.hypot(1.0, 3.0) * DEG)

@@ -52,7 +52,9 @@ def test_one_joint_state_per_instant_with_copied_stamps_despite_skew_and_order(h
         rng.shuffle(order)  # arrival order must not matter
         for seg in order:
             skew = 0 if seg == "pelvis" else int(rng.integers(-1_000_000, 1_000_000))  # any two within 2 ms
-            harness.publish(seg, t_ns + skew, ori[seg], frame_id="world")
+            # The shank's fusion reports its attitude covariance (rad², world axes).
+            cov = [0.05 ** 2, 0, 0, 0, 0.04 ** 2, 0, 0, 0, 0.1] if seg == "shank_r" else None
+            harness.publish(seg, t_ns + skew, ori[seg], frame_id="world", orientation_cov=cov)
         sent.append((t_ns, expect))
         time.sleep(0.002)
     assert harness.wait_for(lambda: len(harness.joint_states) >= n, timeout=10.0)
@@ -67,6 +69,10 @@ def test_one_joint_state_per_instant_with_copied_stamps_despite_skew_and_order(h
         for name, pos, sigma in zip(msg.name, msg.position, msg.effort):
             assert pos == pytest.approx(expect[name], abs=1e-9), name
             assert 0.0 < sigma < math.radians(15.0)
+        sigma = dict(zip(msg.name, msg.effort))
+        # Thigh: covariance unknown (all zeros) -> orientation_sigma_deg (1 deg); shank: 0.05 rad.
+        assert sigma["knee_flexion_r"] == pytest.approx(math.hypot(math.radians(1.0), 0.05), rel=1e-9)
+        assert sigma["hip_flexion_r"] == pytest.approx(math.sqrt(2.0) * math.radians(1.0), rel=1e-9)
 
 
 def test_nan_orientation_invalidates_its_joints_and_is_diagnosed(harness):
@@ -109,7 +115,7 @@ def test_bad_parameters_refuse_to_start(harness):
 def test_missing_sensor_across_processes_goes_nan_promptly_and_recovers(harness):
     """The node in its own process; the foot's board stops for 0.6 s, then streams again."""
     node_proc = harness.spawn(["-m", "joint_angles.joint_angle_node", "--ros-args",
-                               "-p", "deadline_s:=0.012", "-p", "diagnostics_period_s:=30.0"])
+                               "-p", "deadline_s:=0.03", "-p", "diagnostics_period_s:=30.0"])
     harness.imu_publishers(RIGHT_LEG_SEGMENTS)
     harness.record()
     harness.start()
@@ -146,11 +152,15 @@ def test_missing_sensor_across_processes_goes_nan_promptly_and_recovers(harness)
         assert all(math.isfinite(p) for j, p in enumerate(msg.position) if j != ankle)
     # The first instant without the foot: published after the deadline, not later.
     t_first_nan = got[stop_k][0] - sent_wall[T0_NS + stop_k * PERIOD_NS]
-    # 12 ms deadline + up to two check periods (18 ms); slack for a shared 2-core machine.
-    assert t_first_nan < 0.060, f"NaN took {t_first_nan * 1e3:.1f} ms"
-    # While it is absent the others are not held back by a deadline per instant.
-    lat = [got[k][0] - sent_wall[T0_NS + k * PERIOD_NS] for k in range(stop_k + 5, resume_k)]
-    assert np.median(lat) < 0.010, f"median latency while foot absent {np.median(lat) * 1e3:.1f} ms"
+    # 30 ms deadline (long enough that a loaded 2-core test machine does not miss real
+    # samples) + up to two check periods: 45 ms; plus scheduling slack.
+    assert t_first_nan < 0.100, f"NaN took {t_first_nan * 1e3:.1f} ms"
+    # While it is absent the others are not held back by a deadline per instant: the foot
+    # missed one deadline, not one per instant (a count, robust to the machine's load).
+    inputs = [st for _, st in harness.diag_statuses() if st.name.endswith(": inputs")]
+    missed = {kv.key: kv.value for kv in inputs[-1].values}
+    assert missed["foot_r.deadline_missed"] == "1"
+    assert missed["pelvis.deadline_missed"] == "0"
     # Diagnostics name the joint and the segment promptly (the periodic summary is 30 s away).
     statuses = harness.diag_statuses()
     bad = [t for t, st in statuses if "ankle_dorsiflexion_r" in st.name and "foot_r" in st.message

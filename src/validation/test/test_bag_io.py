@@ -1,9 +1,6 @@
 """bagio: rosbag2 MCAP writing/reading, readable by rosbags and the mcap library; repair; errors."""
-import os
-import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -100,6 +97,27 @@ def test_roundtrip_rosbags_and_mcap_read_equal_contents(tmp_path, compression):
     assert ours.message_count == len(sent)
     assert ours.session_info() == {"subject_id": "S01"}
     assert sorted((m.topic, m.log_time_ns, m.data) for m in ours.messages()) == sorted(sent)
+    # the fast file-order path reads the same messages, in the order they were written
+    assert [(m.topic, m.log_time_ns, m.data) for m in ours.messages(ordered=False)] == sent
+    assert [m.log_time_ns for m in ours.messages([IMU_TOPIC], ordered=False)] == \
+        [t for topic, t, _ in sent if topic == IMU_TOPIC]
+
+
+def test_corrupt_chunk_is_named_not_silently_skipped(tmp_path):
+    bag = tmp_path / "b"
+    w, sent = write_bag(bag, n=500, compression="none", chunk_size=20_000)
+    w.close()
+    f = bag / "b_0.mcap"
+    data = bytearray(f.read_bytes())
+    from mcap.reader import make_reader
+    with open(f, "rb") as fh:
+        chunk = make_reader(fh).get_summary().chunk_indexes[1]
+    data[chunk.chunk_start_offset + chunk.chunk_length - 50] ^= 0xFF  # one flipped byte in a message
+    f.write_bytes(bytes(data))
+    for ordered in (True, False):
+        with pytest.raises(BagError) as err:
+            list(BagReader(bag).messages(ordered=ordered))
+        assert "b_0.mcap" in str(err.value) and ("CRC" in str(err.value) or "crc" in str(err.value))
 
 
 def test_metadata_yaml_is_ros2_bag_info_v9(tmp_path):

@@ -133,14 +133,17 @@ def test_vicon_reference_with_a_gap_is_labelled_partial(tmp_path):
 
 
 def _write_bag(path, t, angles, gyro, nan_span=None):
+    """A bag with joint_angles and IMU topics; ``gyro``: (N, 3) for shank_r, or segment → (N, 3)."""
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Imu, JointState
 
     from validation.bagio import BagWriter
     names = list(angles)
+    gyros = gyro if isinstance(gyro, dict) else {"shank_r": gyro}
     with BagWriter(path, compression="none", fsync=False) as w:
         w.add_topic("/joint_angles", "sensor_msgs/msg/JointState")
-        w.add_topic("/shank_r/imu/data_raw", "sensor_msgs/msg/Imu")
+        for seg in gyros:
+            w.add_topic(f"/{seg}/imu/data_raw", "sensor_msgs/msg/Imu")
         for i, ti in enumerate(t):
             ns = int(round(ti * 1e9))
             m = JointState()
@@ -151,11 +154,12 @@ def _write_bag(path, t, angles, gyro, nan_span=None):
                 pos = [math.nan] * len(names)
             m.position = pos
             w.write("/joint_angles", ns + 3_000_000, serialize_message(m))
-            imu = Imu()
-            imu.header.stamp = m.header.stamp
-            imu.header.frame_id = "shank_r_imu"
-            imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = (float(v) for v in gyro[i])
-            w.write("/shank_r/imu/data_raw", ns + 1_000_000, serialize_message(imu))
+            for seg, g in gyros.items():
+                imu = Imu()
+                imu.header.stamp = m.header.stamp
+                imu.header.frame_id = f"{seg}_imu"
+                imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = (float(v) for v in g[i])
+                w.write(f"/{seg}/imu/data_raw", ns + 1_000_000, serialize_message(imu))
 
 
 def test_bag_estimate_uses_its_shank_gyroscope_and_counts_invalid(tmp_path):
@@ -180,17 +184,21 @@ def test_simulated_session_through_a_bag_against_its_ground_truth(tmp_path):
     from validation.simbag import BASE_STAMP_NS, simulated_raw_streams
     session, streams = simulated_raw_streams(seed=2, walk_s=12.0)
     t0 = BASE_STAMP_NS * 1e-9
-    _write_bag(tmp_path / "bag", session.t + t0, session.joint_angles, streams["shank_r"][1])
+    _write_bag(tmp_path / "bag", session.t + t0, session.joint_angles,
+               {seg: streams[seg][1] for seg in ("shank_r", "foot_r")})
     write_ground_truth_csv(tmp_path / "truth.csv", session, t0_s=t0)
-    s = run_compare(tmp_path / "bag", tmp_path / "truth.csv", tmp_path / "out", figures=False)
-    assert abs(s["lag"]["lag_s"]) < 0.002
-    for j, e in s["joints"].items():
-        assert e["rmse_deg"] < 1e-3, j
-    ics = np.array(s["gait"]["r"]["ic_s"]) - t0
-    truth = session.events["initial_contact_r"]
-    truth = truth[(truth > ics.min() - 0.5) & (truth < ics.max() + 0.5)]
-    err = [ics[np.argmin(np.abs(ics - x))] - x for x in truth]
-    assert len(ics) >= len(truth) - 1 and np.max(np.abs(err)) < 0.12, err
+    for segs in (None, ["foot_r"]):
+        s = run_compare(tmp_path / "bag", tmp_path / "truth.csv", tmp_path / "out", figures=False,
+                        segments_gyro=segs)
+        assert abs(s["lag"]["lag_s"]) < 0.002
+        for j, e in s["joints"].items():
+            assert e["rmse_deg"] < 1e-3, j
+        assert s["gait"]["r"]["method"] == f"gyro:{(segs or ['shank_r'])[0]}"
+        ics = np.array(s["gait"]["r"]["ic_s"]) - t0
+        truth = session.events["initial_contact_r"]
+        truth = truth[(truth > ics.min() - 0.5) & (truth < ics.max() + 0.5)]
+        err = [ics[np.argmin(np.abs(ics - x))] - x for x in truth]
+        assert len(ics) >= len(truth) - 1 and np.max(np.abs(err)) < 0.12, (segs, err)
 
 
 def test_simulated_session_full_chain(tmp_path):
@@ -249,6 +257,18 @@ def test_cli_errors_are_one_line(tmp_path, capsys, synthetic_session):
         assert len(err) == 1 and message in err[0], (args, err)
 
 
+def test_sign_mismatches_are_reported_not_flipped(tmp_path):
+    walk = synthetic_walk(seed=9, strides=8)
+    right = {j: x for j, x in walk.angles.items() if j.endswith("_r")}
+    est = dict(right, knee_flexion_r=-right["knee_flexion_r"])   # an estimator with the knee sign inverted
+    write_angle_csv(tmp_path / "est.csv", walk.t, est)
+    write_angle_csv(tmp_path / "ref.csv", walk.t, right)
+    s = run_compare(tmp_path / "est.csv", tmp_path / "ref.csv", tmp_path / "o", lag_s=0.0, figures=False)
+    assert s["joints"]["knee_flexion_r"]["r"] == pytest.approx(-1.0, abs=1e-6)      # reported as measured
+    assert any("est.csv" in w and "knee_flexion_r" in w and "inverted" in w for w in s["warnings"])
+    assert any("anti-correlated" in w and "knee_flexion_r" in w for w in s["warnings"])
+
+
 def test_no_clear_lag_peak_is_an_error_not_a_guess(tmp_path, capsys):
     t = np.arange(0, 30, 0.01)
     knee = np.radians(30 + 25 * np.sin(2 * np.pi * t / 1.1))   # perfectly periodic
@@ -259,6 +279,9 @@ def test_no_clear_lag_peak_is_an_error_not_a_guess(tmp_path, capsys):
     # With the lag given there is no search, and the comparison goes ahead.
     s = run_compare(tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "o2", lag_s=-3.0, figures=False)
     assert s["lag"]["source"] == "given" and s["joints"]["knee_flexion_r"]["rmse_deg"] < 1e-6
+    # A shared start trigger: the first samples are simultaneous.
+    s = run_compare(tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "o3", align_starts=True, figures=False)
+    assert s["lag"]["source"] == "starts" and s["lag"]["lag_s"] == pytest.approx(-3.0)
 
 
 def test_cli_real_process_exit_code_and_no_traceback(tmp_path):
@@ -269,3 +292,37 @@ def test_cli_real_process_exit_code_and_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1
     assert "fewer than two samples" in proc.stderr
+
+
+def test_c3d_reference_at_another_rate(tmp_path):
+    """A 120 Hz C3D of Plug-in Gait outputs (written with the c3d package) against a 100 Hz estimate."""
+    import warnings
+
+    import c3d
+    walk = synthetic_walk(seed=13, strides=10, rate_hz=1200.0)
+    t_ref = walk.t[::10]                                      # 120 Hz
+    labels = ["RHipAngles", "RKneeAngles", "RAnkleAngles"]
+    w = c3d.Writer(point_rate=120.0)
+    for i in range(0, walk.t.size, 10):
+        pts = np.zeros((3, 5), np.float32)
+        pts[0, :3] = np.degrees([walk.angles["hip_flexion_r"][i], walk.angles["hip_adduction_r"][i],
+                                 walk.angles["hip_rotation_r"][i]])
+        pts[1, 0] = np.degrees(walk.angles["knee_flexion_r"][i])
+        pts[2, 0] = np.degrees(walk.angles["ankle_dorsiflexion_r"][i])
+        w.add_frames([(pts, np.zeros((0, 0)))])
+    w.set_point_labels(labels)
+    w.point_group.add_str("ANGLE_UNITS", "", "deg", 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with open(tmp_path / "trial.c3d", "wb") as h:
+            w.write(h)
+    t_est = np.arange(walk.t[0] + 0.3, walk.t[-1] - 0.3, 0.01)
+    est = {j: np.interp(t_est, walk.t, walk.angles[j]) for j in ("hip_flexion_r", "knee_flexion_r",
+                                                                   "ankle_dorsiflexion_r")}
+    write_angle_csv(tmp_path / "est.csv", t_est + 42.0, est)
+    s = run_compare(tmp_path / "est.csv", tmp_path / "trial.c3d", tmp_path / "o", figures=False)
+    assert s["reference_format"] == "c3d" and s["rate_hz"] == pytest.approx(100.0)
+    assert s["lag"]["lag_s"] == pytest.approx(42.0, abs=0.005)
+    assert t_ref[1] - t_ref[0] == pytest.approx(1 / 120.0)
+    for j, e in s["joints"].items():
+        assert e["rmse_deg"] < 0.3 and e["r"] > 0.999, j   # float32 storage and interpolation only

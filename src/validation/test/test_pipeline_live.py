@@ -9,7 +9,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -33,7 +32,7 @@ def test_reprocess_reproduces_live_joint_angles(tmp_path):
     from joint_angles.joint_angle_node import JointAngleNode
     from validation.record import RecorderNode
 
-    session, streams = simulated_raw_streams(seed=3, segments=SEGMENTS, walk_s=4.0)
+    session, streams = simulated_raw_streams(seed=3, segments=SEGMENTS, walk_s=6.0, rate_hz=50.0)  # 50 Hz: half the load
     n = len(session.t)
     stamps = BASE_STAMP_NS + np.rint(session.t * 1e9).astype(np.int64)
     payloads = {}
@@ -117,6 +116,7 @@ def test_reprocess_reproduces_live_joint_angles(tmp_path):
     both = ~np.isnan(live_pos)
     assert both.mean() > 0.9
     err = np.abs(off[both] - live_pos[both])
+    print(f"live vs reprocessed joint_angles: {len(live_stamps)} instants, max |difference| {err.max():.3e} rad")
     assert err.max() <= 1e-9, f"max difference {err.max():.3e} rad"
 
     # The recorded orientations are reproduced too (same EKF loop, same frame).

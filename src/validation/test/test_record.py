@@ -5,7 +5,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +18,7 @@ from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import String
 
 from imu_driver.ros_common import CALIBRATION_QOS, IMU_QOS, JOINT_ANGLES_QOS, ParameterError
-from validation.bagio import BagReader, repair_bag
+from validation.bagio import BagReader
 from validation.record import RecorderNode
 
 
@@ -59,6 +58,9 @@ def test_records_live_topics_readable_by_rosbags_and_mcap(ctx, tmp_path):
     cal_pub = src.create_publisher(QuaternionStamped, "/pelvis/calibration", CALIBRATION_QOS)
     ja_pub = src.create_publisher(JointState, "/joint_angles", JOINT_ANGLES_QOS)
     other_pub = src.create_publisher(String, "/chatter", 10)
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    # a best-effort publisher: a reliable reader would never match it, the recorder adapts
+    be_pub = src.create_publisher(Imu, "/foot_r/imu/data", QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
     cal = QuaternionStamped()
     cal.header.frame_id = "pelvis"
     cal.quaternion.z, cal.quaternion.w = 0.6, 0.8
@@ -68,17 +70,20 @@ def test_records_live_topics_readable_by_rosbags_and_mcap(ctx, tmp_path):
     rec = RecorderNode(context=ctx, parameter_overrides=[
         Parameter("output", value=str(bag)), Parameter("subject_id", value="S07"),
         Parameter("session_id", value="walk-2"), Parameter("board_ids", value=[1, 2, 3, 4]),
-        Parameter("firmware_versions", value=["1.2.0"] * 4), Parameter("discovery_period_s", value=0.1)])
+        Parameter("firmware_versions", value=["1.2.0"] * 4), Parameter("discovery_period_s", value=0.1),
+        Parameter("max_bag_duration_s", value=0.3)])
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(src)
     ex.add_node(rec)
     assert spin_until(ex, lambda: imu_pub.get_subscription_count() > 0 and ja_pub.get_subscription_count() > 0
-                      and "/pelvis/calibration" in rec.counts and rec.counts["/pelvis/calibration"] > 0, 10.0)
+                      and "/pelvis/calibration" in rec.counts and rec.counts["/pelvis/calibration"] > 0
+                      and "/foot_r/imu/data" in rec.counts, 10.0)
     n = 150
     for i in range(n):
         imu_pub.publish(make_imu(i))
         ja_pub.publish(JointState(name=["hip_flexion_r"], position=[0.01 * i]))
         other_pub.publish(String(data="not recorded"))
+        be_pub.publish(make_imu(i, "foot_r"))
         spin_until(ex, lambda: False, 0.005)  # 200 Hz: the contract's KEEP_LAST 10 writer is not a burst buffer
     assert spin_until(ex, lambda: rec.counts.get("/pelvis/imu/data_raw") == n
                       and rec.counts.get("/joint_angles") == n, 10.0), rec.counts
@@ -101,13 +106,18 @@ def test_records_live_topics_readable_by_rosbags_and_mcap(ctx, tmp_path):
     assert len(by_topic["/pelvis/calibration"]) == 1 and by_topic["/pelvis/calibration"][0].quaternion.z == 0.6
     assert qos["/pelvis/calibration"][0].durability.name == "TRANSIENT_LOCAL"
     assert qos["/joint_angles"][0].reliability.name == "RELIABLE"
+    assert qos["/foot_r/imu/data"][0].reliability.name == "BEST_EFFORT"
+    assert len(by_topic["/foot_r/imu/data"]) > 0.9 * n  # loopback: best effort loses (almost) nothing
     info = json.loads(by_topic["/session_info"][0].data)
     assert info["subject_id"] == "S07" and info["rig"][2]["board_id"] == 3
 
-    with open(next(bag.glob("*.mcap")), "rb") as f:
-        decoded = {}
-        for _, c, _, d in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
-            decoded.setdefault(c.topic, []).append(d)
+    files = sorted(bag.glob("*.mcap"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    assert len(files) >= 2, "max_bag_duration_s did not split the bag"
+    decoded = {}
+    for path in files:
+        with open(path, "rb") as f:
+            for _, c, _, d in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+                decoded.setdefault(c.topic, []).append(d)
     assert set(decoded) == set(by_topic)
     assert {t: len(v) for t, v in decoded.items()} == {t: len(v) for t, v in by_topic.items()}
     assert [m.linear_acceleration.z for m in decoded["/pelvis/imu/data_raw"]] == \
@@ -177,9 +187,19 @@ def test_sigkill_recovery(ctx, tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    with pytest.raises(Exception):
+    from validation.bagio import BagError
+    with pytest.raises(BagError, match="repair"):
         BagReader(bag)  # no footer yet
-    repair_bag(bag)
+    out = subprocess.run([sys.executable, "-m", "validation.repair", str(bag)], capture_output=True, text=True,
+                         timeout=60, env=os.environ)
+    assert out.returncode == 0 and "repaired" in out.stdout, out.stderr
+    assert (bag / f"{bag.name}_0.mcap.orig").is_file()
+    again = subprocess.run([sys.executable, "-m", "validation.repair", str(bag)], capture_output=True, text=True,
+                           timeout=60, env=os.environ)
+    assert again.returncode == 0 and "intact" in again.stdout
+    bad = subprocess.run([sys.executable, "-m", "validation.repair", str(tmp_path / "nothing")], capture_output=True,
+                         text=True, timeout=60, env=os.environ)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "nothing" in bad.stderr
     r = BagReader(bag)
     msgs = [m for m in r.messages(["/pelvis/imu/data_raw"])]
     from validation.bagio import header_stamp_ns

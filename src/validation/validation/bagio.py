@@ -25,6 +25,7 @@ import os
 import re
 import threading
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -187,6 +188,169 @@ def message_class(type_name: str):
     return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
 
 
+# --- a lean MCAP writer (the hot path of the recorder: one struct.pack per message) -------------
+
+_MSG_HEADER = __import__("struct").Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish
+
+
+def _record_bytes(record) -> bytes:
+    from mcap.data_stream import RecordBuilder
+    rb = RecordBuilder()
+    record.write(rb)
+    return rb.end()
+
+
+class McapFileWriter:
+    """Chunked MCAP (spec v0) with message indexes, chunk/metadata indexes and a summary.
+
+    Same file layout as the ``mcap`` library's Writer (whose record classes it uses), but
+    a message costs one ``struct.pack`` and a list append.  ``compression``: ``""``,
+    ``"lz4"`` or ``"zstd"``.  Schemas and channels are written in the data section as they
+    are registered (and repeated in the summary); :meth:`flush` closes the open chunk.
+    """
+
+    def __init__(self, stream, compression: str = "zstd", chunk_size: int = 1 << 20,
+                 library: str = "marcha validation.bagio"):
+        from mcap.records import Header
+        if compression == "lz4":
+            import lz4.frame
+            self._compress = lz4.frame.compress
+        elif compression == "zstd":
+            import zstandard
+            self._compress = zstandard.ZstdCompressor().compress
+        elif compression == "":
+            self._compress = None
+        else:
+            raise ValueError(f"unknown MCAP compression {compression!r}")
+        self._stream = stream
+        self._compression = compression
+        self.chunk_size = int(chunk_size)
+        self._schemas, self._channels = {}, {}
+        self._chunk_indexes, self._metadata_indexes = [], []
+        self._counts = {}
+        self.message_count = 0
+        self._metadata_count = 0
+        self._start = None
+        self._end = 0
+        self._reset_chunk()
+        stream.write(MCAP_MAGIC + _record_bytes(Header(profile="ros2", library=library)))
+
+    def _reset_chunk(self):
+        self._parts = []
+        self._size = 0
+        self._index = {}
+        self._c_start = None
+        self._c_end = 0
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        from mcap.records import Schema
+        sid = len(self._schemas) + 1
+        rec = Schema(id=sid, name=name, encoding=encoding, data=data)
+        self._schemas[sid] = rec
+        self._stream.write(_record_bytes(rec))
+        return sid
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict) -> int:
+        from mcap.records import Channel
+        cid = len(self._channels) + 1
+        rec = Channel(id=cid, topic=topic, message_encoding=message_encoding, schema_id=schema_id,
+                      metadata=dict(metadata))
+        self._channels[cid] = rec
+        self._counts[cid] = 0
+        self._stream.write(_record_bytes(rec))
+        return cid
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int | None = None,
+                    sequence: int = 0) -> None:
+        idx = self._index.get(channel_id)
+        if idx is None:
+            idx = self._index[channel_id] = []
+        idx.append((log_time, self._size))
+        self._parts.append(_MSG_HEADER.pack(5, 22 + len(data), channel_id, sequence, log_time,
+                                            log_time if publish_time is None else publish_time))
+        self._parts.append(data)
+        self._size += 31 + len(data)
+        if self._c_start is None or log_time < self._c_start:
+            self._c_start = log_time
+        if log_time > self._c_end:
+            self._c_end = log_time
+        self._counts[channel_id] += 1
+        self.message_count += 1
+        if self._size >= self.chunk_size:
+            self.close_chunk()
+
+    def add_metadata(self, name: str, data: dict) -> None:
+        from mcap.records import Metadata, MetadataIndex
+        self.close_chunk()
+        raw = _record_bytes(Metadata(name=name, metadata=dict(data)))
+        self._metadata_indexes.append(MetadataIndex(offset=self._stream.tell(), length=len(raw), name=name))
+        self._stream.write(raw)
+        self._metadata_count += 1
+
+    def close_chunk(self) -> None:
+        """Write the open chunk (if any) and its message indexes."""
+        from mcap.records import Chunk, ChunkIndex, MessageIndex
+        if not self._parts:
+            return
+        body = b"".join(self._parts)
+        comp = self._compress(body) if self._compress else body
+        chunk = _record_bytes(Chunk(compression=self._compression, data=comp, message_start_time=self._c_start,
+                                    message_end_time=self._c_end, uncompressed_crc=zlib.crc32(body),
+                                    uncompressed_size=len(body)))
+        start = self._stream.tell()
+        offsets, pieces, pos = {}, [], start + len(chunk)
+        for cid, recs in self._index.items():
+            raw = _record_bytes(MessageIndex(channel_id=cid, records=recs))
+            offsets[cid] = pos
+            pieces.append(raw)
+            pos += len(raw)
+        index_len = pos - start - len(chunk)
+        self._stream.write(chunk + b"".join(pieces))  # one write: a chunk lands whole or not at all
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=self._c_start, message_end_time=self._c_end, chunk_start_offset=start,
+            chunk_length=len(chunk), message_index_offsets=offsets, message_index_length=index_len,
+            compression=self._compression, compressed_size=len(comp), uncompressed_size=len(body)))
+        self._start = self._c_start if self._start is None else min(self._start, self._c_start)
+        self._end = max(self._end, self._c_end)
+        self._reset_chunk()
+
+    def flush(self) -> None:
+        self.close_chunk()
+        self._stream.flush()
+
+    def finish(self) -> None:
+        """Close the chunk, write DataEnd, the summary (with offsets) and the footer."""
+        from mcap.opcode import Opcode
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+        self.close_chunk()
+        self._stream.write(_record_bytes(DataEnd(data_section_crc=0)))
+        summary_start = self._stream.tell()
+        groups, pos = [], summary_start
+        out = []
+        stats = Statistics(message_count=self.message_count, schema_count=len(self._schemas),
+                           channel_count=len(self._channels), attachment_count=0,
+                           metadata_count=self._metadata_count, chunk_count=len(self._chunk_indexes),
+                           message_start_time=self._start or 0, message_end_time=self._end,
+                           channel_message_counts=dict(self._counts))
+        for opcode, records in ((Opcode.SCHEMA, list(self._schemas.values())),
+                                (Opcode.CHANNEL, list(self._channels.values())),
+                                (Opcode.STATISTICS, [stats]),
+                                (Opcode.CHUNK_INDEX, self._chunk_indexes),
+                                (Opcode.METADATA_INDEX, self._metadata_indexes)):
+            if not records:
+                continue
+            raw = b"".join(_record_bytes(r) for r in records)
+            groups.append(SummaryOffset(group_opcode=opcode, group_start=pos, group_length=len(raw)))
+            out.append(raw)
+            pos += len(raw)
+        offsets_start = pos
+        out.extend(_record_bytes(g) for g in groups)
+        self._stream.write(b"".join(out))
+        self._stream.write(_record_bytes(Footer(summary_start=summary_start, summary_offset_start=offsets_start,
+                                                summary_crc=0)) + MCAP_MAGIC)
+        self._stream.flush()
+
+
 # --- writer ------------------------------------------------------------------------------------
 
 @dataclass
@@ -310,15 +474,13 @@ class BagWriter:
 
     # -- file management
     def _open_file(self) -> None:
-        from mcap.writer import CompressionType, Writer
         name = f"{self.path.name}_{len(self._files)}.mcap"
         try:
             self._stream = open(self.path / name, "xb")
         except OSError as exc:
             raise BagError(self.path / name, f"cannot create: {exc.strerror}") from None
-        comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
-        self._writer = Writer(self._stream, chunk_size=self.chunk_size, compression=comp[self.compression])
-        self._writer.start(profile="ros2", library="marcha validation.bagio (mcap python)")
+        self._writer = McapFileWriter(self._stream, compression="" if self.compression == "none" else self.compression,
+                                      chunk_size=self.chunk_size)
         self._files.append(_FileStats(path=name))
         self._channel_ids = {}
         self._schema_ids = {}
@@ -331,12 +493,11 @@ class BagWriter:
     def _register_channel(self, topic: TopicInfo) -> None:
         if topic.type not in self._schema_ids:
             text, _ = message_definition(topic.type)
-            self._schema_ids[topic.type] = self._writer.register_schema(
-                name=topic.type, encoding="ros2msg", data=text.encode())
+            self._schema_ids[topic.type] = self._writer.register_schema(topic.type, "ros2msg", text.encode())
         self._channel_ids[topic.name] = self._writer.register_channel(
-            topic=topic.name, message_encoding="cdr", schema_id=self._schema_ids[topic.type],
-            metadata={"offered_qos_profiles": _yaml_dump(topic.offered_qos_profiles),
-                      "topic_type_hash": topic.type_description_hash})
+            topic.name, "cdr", self._schema_ids[topic.type],
+            {"offered_qos_profiles": _yaml_dump(topic.offered_qos_profiles),
+             "topic_type_hash": topic.type_description_hash})
 
     def _finish_file(self) -> None:
         stats = self._files[-1]
@@ -408,7 +569,7 @@ class BagWriter:
         with self._lock:
             self._check()
             stats = self._files[-1]
-            if self._split_due(stats, log_time_ns):
+            if (self.split_size_bytes or self.split_duration_ns) and self._split_due(stats, log_time_ns):
                 try:
                     self._finish_file()
                     self._open_file()
@@ -416,7 +577,7 @@ class BagWriter:
                     raise self._fail(exc, "splitting") from None
                 stats = self._files[-1]
             try:
-                self._writer.add_message(self._channel_ids[topic], log_time_ns, data, log_time_ns)
+                self._writer.add_message(self._channel_ids[topic], log_time_ns, data)
             except OSError as exc:
                 raise self._fail(exc, "writing") from None
             if stats.start_ns is None or log_time_ns < stats.start_ns:
@@ -599,10 +760,13 @@ class BagReader:
         """
         from mcap.reader import make_reader
         wanted = None if topics is None else set(topics)
-        for f in self.files:
+        for k, f in enumerate(self.files):
+            if not ordered and self._summaries[k].chunk_indexes:
+                yield from self._chunks_in_file_order(f, self._summaries[k], wanted)
+                continue
             try:
                 with open(f, "rb") as fh:
-                    reader = make_reader(fh)
+                    reader = make_reader(fh, validate_crcs=True)
                     for schema, channel, msg in reader.iter_messages(
                             topics=None if wanted is None else list(wanted), log_time_order=ordered):
                         if channel.message_encoding != "cdr" or schema is None:
@@ -612,6 +776,65 @@ class BagReader:
                 raise
             except Exception as exc:
                 raise BagError(f, f"corrupt MCAP data ({type(exc).__name__}: {exc})") from None
+
+    @staticmethod
+    def _chunks_in_file_order(f: Path, summary, wanted):
+        """Messages of a chunked file in file order, parsed directly (a struct per message;
+        ~10x cheaper than the generic reader). Chunk CRCs are checked."""
+        import struct
+        topic_of = {}
+        for cid, ch in summary.channels.items():
+            schema = summary.schemas.get(ch.schema_id)
+            if ch.message_encoding == "cdr" and schema is not None and (wanted is None or ch.topic in wanted):
+                topic_of[cid] = (ch.topic, schema.name)
+        if not topic_of:
+            return
+        unpack_len = struct.Struct("<Q").unpack_from
+        unpack_msg = struct.Struct("<HIQQ").unpack_from
+        try:
+            with open(f, "rb") as fh:
+                for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+                    if wanted is not None and ci.message_index_offsets and \
+                            not any(cid in topic_of for cid in ci.message_index_offsets):
+                        continue  # no wanted channel in this chunk
+                    fh.seek(ci.chunk_start_offset)
+                    rec = fh.read(ci.chunk_length)
+                    if len(rec) != ci.chunk_length or rec[0] != 0x06:
+                        raise BagError(f, f"chunk at offset {ci.chunk_start_offset} is unreadable")
+                    pos = 9 + 8 + 8
+                    usize = unpack_len(rec, pos)[0]
+                    crc = int.from_bytes(rec[pos + 8:pos + 12], "little")
+                    pos += 12
+                    n = int.from_bytes(rec[pos:pos + 4], "little")
+                    comp = rec[pos + 4:pos + 4 + n].decode()
+                    pos += 4 + n
+                    rlen = unpack_len(rec, pos)[0]
+                    body = rec[pos + 8:pos + 8 + rlen]
+                    if comp == "zstd":
+                        import zstandard
+                        body = zstandard.ZstdDecompressor().decompress(body, max_output_size=usize)
+                    elif comp == "lz4":
+                        import lz4.frame
+                        body = lz4.frame.decompress(body)
+                    elif comp:
+                        raise BagError(f, f"unsupported chunk compression {comp!r}")
+                    if crc and zlib.crc32(body) != crc:
+                        raise BagError(f, f"chunk at offset {ci.chunk_start_offset} fails its CRC")
+                    mv = memoryview(body)
+                    p, end = 0, len(body)
+                    while p < end:
+                        op = body[p]
+                        ln = unpack_len(body, p + 1)[0]
+                        if op == 0x05:
+                            cid, _, log_time, _ = unpack_msg(body, p + 9)
+                            t = topic_of.get(cid)
+                            if t is not None:
+                                yield BagMessage(t[0], t[1], log_time, bytes(mv[p + 31:p + 9 + ln]))
+                        p += 9 + ln
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(f, f"corrupt MCAP data ({type(exc).__name__}: {exc})") from None
 
     def session_info(self) -> dict:
         """The session context (subject, session, rig) the recorder stored, or {}."""

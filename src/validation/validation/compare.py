@@ -254,7 +254,7 @@ def _fmt_span(lo, hi):
 def run_compare(estimate, reference, out_dir, *, reference_format: str = "auto", lag_s: float | None = None,
                 joints=None, segments_gyro=None, maps=None, max_lag_s: float | None = None,
                 rate_hz: float | None = None, time_col=None, time_scale: float = 1.0,
-                lag_joints=None, gyro_bag=None, figures: bool = True) -> dict:
+                lag_joints=None, gyro_bag=None, align_starts: bool = False, figures: bool = True) -> dict:
     """Compare an estimate with a reference and write the outputs into ``out_dir``.
 
     ``estimate``: bag directory / ``.mcap`` (``joint_angles``, rad) or angle CSV;
@@ -266,7 +266,9 @@ def run_compare(estimate, reference, out_dir, *, reference_format: str = "auto",
     to compare (default: all both provide); ``segments_gyro``: segment names whose gyroscope
     in the bag gives the gait events, or a dict ``segment → (t (K,) s, gyro (K,3)
     rad/s)`` for a CSV estimate; ``gyro_bag``: a bag whose shank/foot IMU topics give
-    the gait events (e.g. the raw bag a CSV estimate was computed from); ``maps``: ColumnMaps or ``--map`` strings for the
+    the gait events (e.g. the raw bag a CSV estimate was computed from);
+    ``align_starts``: take the two first samples as simultaneous (a shared start
+    trigger) instead of searching; ``maps``: ColumnMaps or ``--map`` strings for the
     reference; ``rate_hz``: the common rate (default the lower of the two).
 
     Returns the summary dict (also ``metrics.json``): ``joints[name]`` holds the
@@ -319,6 +321,10 @@ def run_compare(estimate, reference, out_dir, *, reference_format: str = "auto",
             raise CompareError("none of the lag joints is compared; pick them among " + ", ".join(joints))
     else:
         lag_joints = [j for j in joints if j.startswith(("knee_flexion", "hip_flexion"))] or list(joints)
+    if align_starts:
+        if lag_s is not None:
+            raise CompareError("give either a lag or align_starts, not both")
+        lag_s = float(est.t[0] - ref.t[0])  # a shared trigger started both recordings
     if lag_s is None:
         est_mat = np.column_stack([est.angles[j] for j in lag_joints])
         ref_mat = np.column_stack([ref.angles[j] for j in lag_joints])
@@ -334,6 +340,10 @@ def run_compare(estimate, reference, out_dir, *, reference_format: str = "auto",
     else:
         lag, lag_res = float(lag_s), None
         lag_info = {"lag_s": lag, "source": "given", "message": f"lag {lag:.3f} s given, not searched"}
+    if align_starts:
+        lag_info["source"] = "starts"
+        lag_info["message"] = (f"first samples taken as simultaneous (lag {lag:.3f} s = estimate start − "
+                               f"reference start), not searched")
 
     span = overlap_span(est.t, ref.t, lag)
     if span is None or span[1] - span[0] < MIN_OVERLAP_S:
@@ -454,6 +464,8 @@ def build_parser(prog="compare") -> argparse.ArgumentParser:
     p.add_argument("--format", default="auto", choices=("auto",) + FORMATS, help="reference format")
     p.add_argument("--lag", type=float, default=None, help="clock offset in s (reference t + lag = estimate t); "
                                                            "skips the search")
+    p.add_argument("--align-starts", action="store_true",
+                   help="the first samples of both recordings are simultaneous (shared trigger); no search")
     p.add_argument("--max-lag", type=float, default=None, help="search only |lag| <= this (s)")
     p.add_argument("--map", action="append", default=[], metavar="JOINT=COLUMN[:UNIT[:SIGN]]",
                    help="reference column mapping, repeatable (knee_flexion_r=RKneeFlex:deg:-1)")
@@ -490,7 +502,7 @@ def main(args=None) -> int:
                               segments_gyro=ns.gait_segment, maps=maps, max_lag_s=ns.max_lag, rate_hz=ns.rate,
                               time_col=time_col, time_scale=time_scale, figures=not ns.no_figures,
                               lag_joints=ns.lag_joints.split(",") if ns.lag_joints else None,
-                              gyro_bag=ns.gyro_bag)
+                              gyro_bag=ns.gyro_bag, align_starts=ns.align_starts)
     except (CompareError, ReferenceFormatError) as exc:
         print(f"compare: error: {exc}", file=sys.stderr)
         return 2

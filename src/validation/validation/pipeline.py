@@ -26,9 +26,6 @@ Every problem with the input raises :class:`PipelineError` (one line naming the 
 from __future__ import annotations
 
 import math
-import os
-import re
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -169,6 +166,7 @@ class RawSession:
     session_info: dict
     passthrough: list                   # (topic, type, qos, [(log_ns, data)]) copied to the output
     start_ns: int = 0                   # first raw sample stamp
+    recorded_imu_stamps: dict = field(default_factory=dict)  # seg -> stamps of the recorded imu/data
 
 
 def _raw_topic(seg):
@@ -213,7 +211,8 @@ def load_session(path, segments=None, progress=None) -> RawSession:
     raw_data = {s: ([], []) for s in segments}
     raw_topic_seg = {_raw_topic(s): s for s in segments}
     cal_data = {s: [] for s in segments}
-    imu_first = {}
+    from validation.bagio import header_stamp_ns
+    imu_stamps = {}
     ja = []
     passthrough = {}
     copy_topics = set(raw_topic_seg) | {SESSION_INFO_TOPIC}
@@ -232,9 +231,8 @@ def load_session(path, segments=None, progress=None) -> RawSession:
                 cal_data[cal_topics[m.topic]].append((m.log_time_ns, m.data))
             elif m.topic in imu_topics:
                 s = imu_topics[m.topic]
-                if s not in imu_first and topics[m.topic].type == IMU_TYPE:
-                    from validation.bagio import header_stamp_ns
-                    imu_first[s] = header_stamp_ns(m.data)
+                if topics[m.topic].type == IMU_TYPE:
+                    imu_stamps.setdefault(s, []).append(header_stamp_ns(m.data))
             elif m.topic == ja_topic and topics[m.topic].type == JOINT_STATE_TYPE:
                 ja.append(m.data)
             if m.topic in copy_topics:
@@ -281,7 +279,10 @@ def load_session(path, segments=None, progress=None) -> RawSession:
         info = topics[topic]
         pt.append((topic, info.type, info.offered_qos_profiles, items))
     start = min(int(s.stamp_ns[0]) for s in segs.values())
-    return RawSession(str(path), segs, cals, imu_first, rec_ja, reader.session_info(), pt, start)
+    imu_first = {s: min(v) for s, v in imu_stamps.items() if v}
+    rs = RawSession(str(path), segs, cals, imu_first, rec_ja, reader.session_info(), pt, start)
+    rs.recorded_imu_stamps = {s: np.asarray(v, np.int64) for s, v in imu_stamps.items()}
+    return rs
 
 
 def apply_sensor_calibration(session: RawSession, directory) -> dict:
@@ -350,7 +351,9 @@ def common_time_base(session: RawSession, segments, upto_ns=None, from_ns=None):
 @dataclass
 class SessionCalibration:
     """Per segment ``q_segment_sensor`` (Rotation), reference stamp (ns), and the stamp (ns)
-    after which the live graph had it (the EKF nodes start publishing after it)."""
+    after which the live graph had it (the EKF nodes start publishing after it).
+    ``history``: seg → all calibrations in arrival order ``(available_after_ns, Rotation,
+    reference_ns, log_ns or None)`` (a recorded session may have been recalibrated)."""
     segment_from_sensor: dict
     reference_ns: int
     available_after_ns: dict
@@ -358,6 +361,12 @@ class SessionCalibration:
     phases: dict = field(default_factory=dict)
     quality: dict = field(default_factory=dict)
     log_ns: dict = field(default_factory=dict)
+    history: dict = field(default_factory=dict)
+
+    def calibrations_of(self, seg: str) -> list:
+        if seg in self.history:
+            return [(a, rot, ref) for a, rot, ref, _ in self.history[seg]]
+        return [(self.available_after_ns[seg], self.segment_from_sensor[seg], self.reference_ns)]
 
 
 def _check_coverage(session, segments, stamps, phases):
@@ -416,9 +425,16 @@ def find_calibration(session: RawSession, segments, config: PipelineConfig) -> S
             raise PipelineError(f"{session.path}: --use-recorded-calibration but no valid "
                                 f"{contract.TOPIC_CALIBRATION} recorded for {', '.join(missing)}")
         last = {s: session.calibrations[s][-1] for s in segments}
+        history = {s: [(_arrival_stamp(session, s, lg), rot, st, lg) for lg, st, rot in session.calibrations[s]]
+                   for s in segments}
+        for s in segments:
+            if s in session.recorded_imu_first_ns:
+                # the recorded imu/data says exactly where the live EKF node started publishing
+                a, rot, st, lg = history[s][0]
+                history[s][0] = (session.recorded_imu_first_ns[s] - 1, rot, st, lg)
         return SessionCalibration({s: last[s][2] for s in segments}, last[segments[0]][1],
-                                  {s: _arrival_stamp(session, s, last[s][0]) for s in segments},
-                                  "recorded", log_ns={s: last[s][0] for s in segments})
+                                  {s: history[s][0][0] for s in segments}, "recorded",
+                                  log_ns={s: last[s][0] for s in segments}, history=history)
     th = calibration_thresholds(config)
     if config.windows:
         data = common_time_base(session, segments)
@@ -537,59 +553,77 @@ class SegmentOrientations:
     heading_offset: float
     reference_lookup: str
     stamp_ns: np.ndarray | None = None
-    rate_cov: np.ndarray | None = None
-    accel_cov: np.ndarray | None = None
+    frame_of: np.ndarray | None = None   # (N,) index of the calibration in force, -1: not published
 
 
-def run_segment(seg: str, stamp_ns, gyro, accel, params, history_s, segment_from_sensor, reference_ns,
-                start_after_ns) -> SegmentOrientations:
-    """The EKF node over one recording: every sample through ``OrientationEkf.update``; published
-    (as ``imu/data``) from the first sample stamped after ``start_after_ns`` once initialised."""
+def run_segment(seg: str, stamp_ns, gyro, accel, params, history_s, calibrations) -> SegmentOrientations:
+    """The EKF node over one recording, step for step.
+
+    Every sample goes through ``OrientationEkf.update`` (t = stamp_ns·1e-9). ``calibrations``:
+    list of ``(available_after_ns, q_segment_sensor Rotation, reference_ns)`` in arrival order;
+    each becomes the node's ``SegmentFrame`` before the first sample stamped after
+    ``available_after_ns`` (resolved at once from the history if it holds an estimate, else at
+    the next initialised sample, as ``EkfNode._on_calibration``/``_on_imu``). A sample is
+    published (``imu/data``) when it is accepted, the filter is initialised and a frame exists.
+    """
     from ekf_fusion.filter import OrientationEkf, SampleStatus
     from ekf_fusion.segment_frame import OrientationHistory, SegmentFrame
     n = len(stamp_ns)
     ekf = OrientationEkf(params)
     history = OrientationHistory(history_s)
+    pending = sorted(calibrations, key=lambda c: c[0])
+    frames = []
     frame = None
-    published = np.zeros(n, dtype=bool)
+    frame_of = np.full(n, -1, dtype=np.int64)
     q_all = np.full((n, 4), np.nan)
     bias_all = np.zeros((n, 3))
     cov_all = np.zeros((n, 3, 3))
     rejected = (SampleStatus.NON_FINITE, SampleStatus.OUT_OF_ORDER)
     t_all = [int(s) * 1e-9 for s in stamp_ns]  # stamp_to_ns(stamp) * 1e-9, as the node
+    stamps = [int(s) for s in stamp_ns]
+    next_at = pending[0][0] if pending else None
     for i in range(n):
+        while next_at is not None and stamps[i] > next_at:
+            _, rot, ref_ns = pending.pop(0)
+            frame = SegmentFrame(rot, ref_ns * 1e-9)
+            if len(history):
+                frame.resolve(history)
+            frames.append(frame)
+            next_at = pending[0][0] if pending else None
         t_s = t_all[i]
         q = ekf.update(t_s, gyro[i], accel[i])
         if ekf.status in rejected or not ekf.initialised:
             continue
         history.add(t_s, q)
         if frame is None:
-            if int(stamp_ns[i]) <= start_after_ns:
-                continue
-            frame = SegmentFrame(segment_from_sensor, reference_ns * 1e-9)
+            continue
+        if not frame.resolved:
             frame.resolve(history)
-        published[i] = True
+        frame_of[i] = len(frames) - 1
         q_all[i] = q
         bias_all[i] = ekf.bias
         cov_all[i] = ekf.attitude_covariance_world()
-    if frame is None:
-        return SegmentOrientations(seg, published, np.zeros((n, 4)), np.zeros((n, 3)), np.zeros((n, 3)),
-                                   np.zeros((n, 9)), dict(ekf.counts), math.nan, "never published")
-    from imu_driver.rotations import rotation_from_wxyz, rotation_to_xyzw
-    idx = np.flatnonzero(published)
+    published = frame_of >= 0
+    from imu_driver.rotations import Rotation, rotation_from_wxyz, rotation_to_xyzw
     q_xyzw = np.zeros((n, 4))
     rate = np.zeros((n, 3))
     acc = np.zeros((n, 3))
     cov = np.zeros((n, 9))
-    if idx.size:
-        world_from_segment = frame.world_from_segment(rotation_from_wxyz(q_all[idx]))
-        q_xyzw[idx] = rotation_to_xyzw(world_from_segment)  # what rotation_to_quaternion_msg writes
-        rz = frame._correction.as_matrix()
+    for k, fr in enumerate(frames):
+        idx = np.flatnonzero(frame_of == k)
+        if not idx.size:
+            continue
+        # what the node computes per sample and writes with rotation_to_quaternion_msg
+        q_xyzw[idx] = rotation_to_xyzw(fr.world_from_segment(rotation_from_wxyz(q_all[idx])))
+        rz = Rotation.from_euler("z", -fr.heading_offset).as_matrix()
         cov[idx] = np.einsum("ij,njk,lk->nil", rz, cov_all[idx], rz).reshape(-1, 9)
-        rate[idx] = frame.segment_from_sensor.apply(gyro[idx] - bias_all[idx])
-        acc[idx] = frame.segment_from_sensor.apply(accel[idx])
+        rate[idx] = fr.segment_from_sensor.apply(gyro[idx] - bias_all[idx])
+        acc[idx] = fr.segment_from_sensor.apply(accel[idx])
+    last = frames[-1] if frames else None
     return SegmentOrientations(seg, published, q_xyzw, rate, acc, cov, dict(ekf.counts),
-                               frame.heading_offset, frame.lookup)
+                               last.heading_offset if last is not None and last.resolved else math.nan,
+                               last.lookup if last is not None else "no calibration arrived",
+                               frame_of=frame_of)
 
 
 def _run_segment_job(args):
@@ -771,6 +805,7 @@ class PipelineResult:
     seconds: dict
     session_span_s: float
     output: str | None = None
+    notes: list = field(default_factory=list)   # warnings for the user (e.g. the live graph lost data)
 
     @property
     def realtime_factor(self) -> float:
@@ -797,19 +832,13 @@ def run_pipeline(raw_bag, out_bag=None, config: PipelineConfig | None = None, cs
     timing["read"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     cal = find_calibration(session, segments, config)
-    if config.use_recorded_calibration:
-        # Start where the live EKF node started publishing, when the bag tells us exactly.
-        for s in segments:
-            if s in session.recorded_imu_first_ns:
-                cal.available_after_ns[s] = session.recorded_imu_first_ns[s] - 1
     timing["calibration"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     jobs = []
     for seg in segments:
         r = session.segments[seg]
         params, history_s = ekf_parameters_for(config, seg)
-        jobs.append((seg, r.stamp_ns, r.gyro, r.accel, params, history_s, cal.segment_from_sensor[seg],
-                     cal.reference_ns, cal.available_after_ns[seg]))
+        jobs.append((seg, r.stamp_ns, r.gyro, r.accel, params, history_s, cal.calibrations_of(seg)))
     results = []
     if config.jobs > 1 and len(jobs) > 1:
         from concurrent.futures import ProcessPoolExecutor
@@ -845,11 +874,37 @@ def run_pipeline(raw_bag, out_bag=None, config: PipelineConfig | None = None, cs
     timing["write"] = time.perf_counter() - t0
     span = max((s.stamp_ns[-1] - s.stamp_ns[0]) * 1e-9 for s in session.segments.values())
     return PipelineResult(segments, cal, orientations, ja, sum(len(s.stamp_ns) for s in session.segments.values()),
-                          timing, float(span), str(out_bag) if out_bag else None)
+                          timing, float(span), str(out_bag) if out_bag else None,
+                          live_differences(session, segments, orientations, ja))
+
+
+def live_differences(session: RawSession, segments, orientations, ja) -> list:
+    """Where the live graph (recorded imu/data, joint_angles) saw other samples than the bag holds:
+    then it cannot be reproduced sample for sample (a queue overflowed, a deadline passed)."""
+    notes = []
+    for seg in segments:
+        live = session.recorded_imu_stamps.get(seg)
+        if live is None or not len(live):
+            continue
+        ours = orientations[seg].stamp_ns[orientations[seg].published]
+        not_raw = np.setdiff1d(live, session.segments[seg].stamp_ns).size
+        not_live = np.setdiff1d(ours[(ours >= live.min()) & (ours <= live.max())], live).size
+        if not_raw or not_live:
+            notes.append(f"{seg}: the live graph lost samples (the recorder missed {not_raw} raw samples the live "
+                         f"EKF used; the live EKF missed {not_live} the bag holds): the reprocessed orientations "
+                         f"differ from the live ones from the first loss on")
+    if session.recorded_joint_angles is not None:
+        live_st = session.recorded_joint_angles[0]
+        inside = (ja.stamps_ns >= live_st.min()) & (ja.stamps_ns <= live_st.max())
+        extra = np.setdiff1d(ja.stamps_ns[inside], live_st).size
+        missing = np.setdiff1d(live_st, ja.stamps_ns).size
+        if extra or missing:
+            notes.append(f"joint_angles: {missing} live instants not reproduced, {extra} instants the live node "
+                         f"did not publish (late or lost samples in the live graph)")
+    return notes
 
 
 def write_output(out_bag, session: RawSession, segments, cal: SessionCalibration, orientations, ja, config):
-    from imu_driver.ros_common import CALIBRATION_QOS  # noqa: F401  (documented QoS below)
     try:
         w = BagWriter(out_bag, compression="zstd", flush_period_s=1.0, fsync=False, live_metadata=False)
     except BagError as exc:
@@ -869,14 +924,13 @@ def write_output(out_bag, session: RawSession, segments, cal: SessionCalibration
         for seg in segments:
             topic = f"/{seg}/{contract.TOPIC_CALIBRATION}"
             w.add_topic(topic, CALIBRATION_TYPE, [qos_dict(depth=1, durability="transient_local")])
-            if cal.log_ns.get(seg) is not None:
-                lt = cal.log_ns[seg]
-            else:
-                r = session.segments[seg]
-                i = int(np.searchsorted(r.stamp_ns, cal.available_after_ns[seg], "right"))
-                lt = int(r.log_ns[min(i, len(r.log_ns) - 1)])
-            cal_msgs.append((lt, topic, encode_transform(cal.reference_ns, seg, contract.imu_frame(seg),
-                                                         cal.segment_from_sensor[seg])))
+            r = session.segments[seg]
+            for k, (after, rot, ref_ns) in enumerate(cal.calibrations_of(seg)):
+                lt = cal.history[seg][k][3] if seg in cal.history else None
+                if lt is None:
+                    i = int(np.searchsorted(r.stamp_ns, after, "right"))
+                    lt = int(r.log_ns[min(i, len(r.log_ns) - 1)])
+                cal_msgs.append((lt, topic, encode_transform(ref_ns, seg, contract.imu_frame(seg), rot)))
         streams.append(cal_msgs)
         for seg in segments:
             topic = f"/{seg}/{contract.TOPIC_IMU}"
@@ -884,10 +938,15 @@ def write_output(out_bag, session: RawSession, segments, cal: SessionCalibration
             o = orientations[seg]
             r = session.segments[seg]
             idx = np.flatnonzero(o.published)
-            rot = cal.segment_from_sensor[seg].as_matrix()
+            gyro_cov = np.zeros((len(idx), 9))
+            accel_cov = np.zeros((len(idx), 9))
+            for k, (_, rot, _) in enumerate(cal.calibrations_of(seg)):
+                sel = o.frame_of[idx] == k
+                m = rot.as_matrix()
+                gyro_cov[sel] = rotate_covariances(r.gyro_cov[idx][sel], m)
+                accel_cov[sel] = rotate_covariances(r.accel_cov[idx][sel], m)
             datas = encode_imu(r.stamp_ns[idx], seg, o.q_xyzw[idx], o.orientation_cov[idx], o.rate[idx],
-                               rotate_covariances(r.gyro_cov[idx], rot), o.accel[idx],
-                               rotate_covariances(r.accel_cov[idx], rot))
+                               gyro_cov, o.accel[idx], accel_cov)
             streams.append(list(zip(r.log_ns[idx].tolist(), [topic] * len(idx), datas)))
         ja_topic = "/" + contract.TOPIC_JOINT_ANGLES
         w.add_topic(ja_topic, JOINT_STATE_TYPE, [qos_dict(depth=10)])

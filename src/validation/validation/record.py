@@ -152,6 +152,8 @@ class RecorderNode(Node):
         self.counts = {}
         self.error: str = ""
         self._closed = False
+        # Receive time: the node clock (sim time when use_sim_time), else the cheaper system clock.
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
         self._diag = DiagnosticsPublisher(self, hardware_id="recorder")
         self._diag.add_task("recording", self._diagnose)
         self._discovery_timer = self.create_timer(p["discovery_period_s"], self.discover)
@@ -228,7 +230,7 @@ class RecorderNode(Node):
         if self.error or self._closed:
             return
         try:
-            self.writer.write(topic, self.get_clock().now().nanoseconds, data)
+            self.writer.write(topic, self.get_clock().now().nanoseconds if self._sim_time else time.time_ns(), data)
         except BagError as exc:
             self._on_write_error(exc)
             return

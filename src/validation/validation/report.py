@@ -62,12 +62,10 @@ def _plt():
 
 
 def _layout(fig):
-    # Fixed margins: tight_layout costs more than drawing the figure itself.
-    rows = max(1, len(fig.axes) and max(ax.get_subplotspec().get_gridspec().nrows for ax in fig.axes
-                                        if ax.get_subplotspec() is not None))
+    # Fixed margins (in inches, so they hold for any number of rows): tight_layout costs
+    # more than drawing the figure itself.
     h = fig.get_figheight()
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=min(0.3, 0.55 / h), top=1 - min(0.2, 0.4 / h),
-                        hspace=min(0.9, 0.75 * rows / h * 1.2), wspace=0.25)
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.55 / h, top=1 - 0.35 / h, hspace=0.6, wspace=0.25)
 
 
 def _grid_axes(plt, n, width=11.0, height=2.6):
@@ -261,6 +259,9 @@ def write_compare_outputs(out_dir, summary: dict, plot: dict, *, figures: bool =
             written["gait_cycles"] = "gait_cycles.png"
         if _lag_figure(out / "lag.png", summary, plot.get("lag")):
             written["lag"] = "lag.png"
+    for stale in ("overlay", "bland_altman", "gait_cycles", "lag"):  # from an earlier run into the same DIR
+        if stale not in written and (out / f"{stale}.png").is_file():
+            (out / f"{stale}.png").unlink()
     summary["files"] = dict(written, summary="summary.md", metrics="metrics.json")
     (out / "summary.md").write_text(compare_markdown(summary, written))
     write_json(out / "metrics.json", summary)

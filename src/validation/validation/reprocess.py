@@ -13,9 +13,10 @@ problem on stderr and exits with code 2.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
+
+import numpy as np
 
 from validation.pipeline import PipelineConfig, PipelineError, load_parameters_file, run_pipeline
 
@@ -112,7 +113,14 @@ def main(args=None):
     except KeyboardInterrupt:
         print(f"error: interrupted; {opts.out_bag} is incomplete", file=sys.stderr)
         sys.exit(130)
-    n_valid = int((res.joint_angles.positions == res.joint_angles.positions).all(axis=1).sum())
+    for note in res.notes:
+        print(f"warning: {note}", file=sys.stderr)
+    pos = res.joint_angles.positions
+    n_valid = int(np.isfinite(pos).all(axis=1).sum())
+    if not np.isfinite(pos).any():
+        print(f"error: {opts.raw_bag}: no valid joint angle in {len(pos)} instants (written to {opts.out_bag} "
+              f"for inspection; check the calibration and the orientations)", file=sys.stderr)
+        sys.exit(2)
     print(f"{opts.out_bag}: {len(res.joint_angles.stamps_ns)} joint-angle instants ({n_valid} all valid) from "
           f"{res.raw_samples} raw samples of {', '.join(res.segments)}; calibration {res.calibration.source}; "
           f"{res.session_span_s:.1f} s of session in {sum(res.seconds.values()):.1f} s "

@@ -21,7 +21,9 @@ can.setfilter(0, pyb.CAN.LIST16, 0, (codec.ID_SYNC, codec.ID_SYNC, codec.ID_SYNC
 
 
 def can_send(can_id, payload):
-    can.send(payload, can_id, timeout=0)   # OSError if no mailbox is free: counted
+    # Sample data never waits (timeout 0: OSError, counted, if the 3 TX mailboxes are full);
+    # CONFIG/STATUS may wait up to 5 ms for a mailbox behind this sample's frames.
+    can.send(payload, can_id, timeout=0 if can_id < codec.config_id(1) else 5)
 
 
 sd = None

@@ -25,7 +25,9 @@ STATUS_PERIOD_MS = 1000
 CONFIG_PERIOD_MS = 2000
 RETRY_PERIOD_MS = 1000
 SYNC_LOST_MS = 1000
-SD_FLUSH_LINES = 50      # batch SD writes: one write per 0.5 s at 100 Hz
+# Batch SD writes right after a sample was served (~0.5 kB: a few ms, well inside one
+# period); a longer card stall delays the next read and is reported as an overrun.
+SD_FLUSH_LINES = 10
 
 
 def _ticks_diff(a, b):

@@ -13,7 +13,8 @@
 3. segment positions from the chain, with the pelvis placed so that the lowest foot
    point (heel or metatarsal heads) touches the ground (smooth minimum) and moving
    horizontally so that the loaded contact points do not slide (integrated on a 200 Hz
-   grid; each load transfer spread over the ~100 ms loading response);
+   grid; each load transfer spread over the loading response / double support), after a
+   small stance-leg correction that gives the body a realistically smooth progression;
 4. each sensor at its lever arm with its mounting rotation and a damped soft-tissue
    oscillation after every initial contact; true angular velocity (sensor frame, from
    orientations ±1 ms around each sample) and specific force (second difference of the
@@ -48,12 +49,17 @@ TRAJECTORY_RATE_HZ = 200.0
 # Smooth-minimum temperature (m) for the foot contact: small against foot clearance
 # (~1-2 cm) so only the loaded points carry the body, large enough to keep it smooth.
 CONTACT_SOFTNESS_M = 0.003
-# Time scale (s, Gaussian SD) of each load transfer between the feet: the vertical ground
-# reaction force rises over the ~100 ms of the loading response (heel pad, sole, knee
-# flexion absorb the impact), i.e. a 10-90 % rise of ~90 ms. Horizontal and vertical alike.
+# Time scale (s, Gaussian SD) of each load transfer between the feet. Horizontal: the
+# braking impulse builds up over the loading response (heel pad, sole). Vertical: the
+# centre of mass turns from falling to rising over the ~120 ms of double support (a
+# 10-90 % transition of ~130 ms), not at a corner where the two legs' arcs meet.
 CONTACT_COMPLIANCE_S = 0.035
-VERTICAL_COMPLIANCE_S = 0.035
+VERTICAL_COMPLIANCE_S = 0.04
 TOE_OFF_PHASE = 0.62
+# Within-step surges of the forward speed faster than this (Gaussian SD, s) are taken out
+# by the stance-leg correction (:meth:`_Motion.smooth_progression`).
+PROGRESSION_SMOOTHING_S = 0.2
+PROGRESSION_ITERATIONS = 3
 STATIC_S = 5.0
 STILL_AFTER_ABDUCTION_S = 2.0
 STATIC_END_S = 2.0
@@ -172,7 +178,7 @@ def _orientations(subject: Subject, pelvis_zxy, joints):
     return rot, rel
 
 
-def _pelvis_trajectory(subject: Subject, rot, rel, dt, load_r, walking):
+def _pelvis_trajectory(subject: Subject, rot, rel, dt, load_r, walking, velocity=False):
     """Pelvis origin in world (M, 3) on a uniform grid of step ``dt`` (s).
 
     Vertical: the lowest foot point (heel or metatarsal heads, either foot) is on the
@@ -200,6 +206,8 @@ def _pelvis_trajectory(subject: Subject, rot, rel, dt, load_r, walking):
     v_xy = -np.einsum("mc,mcd->md", w, dc)
     z_pelvis = gaussian_filter1d(z_pelvis, VERTICAL_COMPLIANCE_S / dt, mode="nearest")
     v_xy = gaussian_filter1d(v_xy, CONTACT_COMPLIANCE_S / dt, axis=0, mode="nearest")
+    if velocity:
+        return v_xy
     p_xy = cumulative_trapezoid(v_xy, dx=dt, axis=0, initial=0.0)
     return np.column_stack([p_xy, z_pelvis])
 
@@ -365,6 +373,37 @@ class _Motion:
         self.gait = _Gait(subject, int(np.ceil(walk_s / t0 * 1.2)) + 4, rng)
         self.phases.append(Phase("walk", self.walk_start, self.total_s))
         self.phases += [Phase(n, self.walk_start + s, self.walk_start + e) for n, s, e in walk_phases]
+        self.progression = None  # stance-leg correction (rad), set by smooth_progression()
+
+    def smooth_progression(self, t, dt, iterations=PROGRESSION_ITERATIONS):
+        """Correct the stance legs so the body progresses as smoothly as a real one.
+
+        Mean normative curves driven rigidly through the chain make the pelvis surge and
+        stall within each step (its forward speed varying by ±40 %, where a real centre
+        of mass varies by ~±10 %). Rotating the loaded leg about its ankle by a small angle
+        (ankle dorsiflexion +δ, hip flexion -δ: the foot stays put, the knee keeps its
+        angle) moves the hip by ~leg length x δ, so δ(t) is chosen to take out the
+        within-step surge (above ~1 Hz) of the forward speed; a few fixed-point iterations
+        on the uniform grid ``t`` (step ``dt``). δ stays within a few degrees, inside the
+        normative spread, and the ground truth includes it (angles are built first).
+        """
+        if self.walk_s <= 0:
+            return
+        leg = self.subject.lengths["thigh"] + self.subject.lengths["shank"]
+        delta = np.zeros(t.size)
+        for _ in range(iterations):
+            self.progression = CubicSpline(t, delta)
+            pelvis, joints, env, phase_r = self.at(t)
+            rot, rel = _orientations(self.subject, pelvis, joints)
+            v_xy = _pelvis_trajectory(self.subject, rot, rel, dt, _load_share_r(phase_r),
+                                      np.clip(env, 0.0, 1.0), velocity=True)
+            heading = _keyframes(t - self.walk_start, *zip(*self.h_keys))
+            forward = v_xy[:, 0] * np.cos(heading) + v_xy[:, 1] * np.sin(heading)
+            surge = forward - gaussian_filter1d(forward, PROGRESSION_SMOOTHING_S / dt, mode="nearest")
+            drift = cumulative_trapezoid(surge, dx=dt, initial=0.0)
+            drift -= gaussian_filter1d(drift, 2.0 * PROGRESSION_SMOOTHING_S / dt, mode="nearest")
+            delta = delta - np.clip(env, 0.0, 1.0) * drift / leg
+        self.progression = CubicSpline(t, delta)
 
     @staticmethod
     def _sway_params(rms, rng, n=24, f_lo=0.05, f_hi=1.2):
@@ -415,6 +454,12 @@ class _Motion:
         env, phase_r = self.envelope_and_phase(t)
         if self.walk_s > 0:
             self.gait.add(phase_r, env, pelvis, joints)
+            if self.progression is not None:
+                delta = self.progression(t)
+                share_r = _load_share_r(phase_r)
+                for side, share in (("r", share_r), ("l", 1.0 - share_r)):
+                    joints[side]["ankle"][:, 0] += share * delta
+                    joints[side]["hip"][:, 0] -= share * delta
             pelvis[:, 0] += _keyframes(t - self.walk_start, *zip(*self.h_keys))
         return pelvis, joints, env, phase_r
 
@@ -480,6 +525,7 @@ def simulate_session(subject: Subject, rate_hz: float = 100.0, segments=RIGHT_LE
     # Pelvis trajectory on the coarse grid.
     dt_c = 1.0 / TRAJECTORY_RATE_HZ
     tc = np.arange(-0.5, total_s + 0.5 + dt_c, dt_c)
+    motion.smooth_progression(tc, dt_c)
     pelvis_c, joints_c, env_c, phase_c = motion.at(tc)
     rot_c, rel_c = _orientations(subject, pelvis_c, joints_c)
     pelvis_pos = CubicSpline(tc, _pelvis_trajectory(subject, rot_c, rel_c, dt_c, _load_share_r(phase_c),
