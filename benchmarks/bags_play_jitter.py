@@ -55,7 +55,7 @@ def main():
         for rate in opts.rates:
             arrivals.clear()
             proc = subprocess.Popen([sys.executable, "-m", "validation.play", str(tmp / "bag"), "--rate", str(rate),
-                                     "--delay", "1.5"], env=os.environ, stdout=subprocess.DEVNULL,
+                                     "--delay", "3.0"], env=os.environ, stdout=subprocess.DEVNULL,
                                     stderr=subprocess.PIPE, text=True)
             end = time.monotonic() + opts.seconds / rate + 30
             while proc.poll() is None and time.monotonic() < end:

@@ -34,8 +34,9 @@ from imu_driver.rotations import inclination_heading_error_deg, rotation_from_wx
 # saturation limits are set to its ±16 g / ±2000 °/s (everything else stays at the shipped
 # MPU-6050 datasheet defaults in "ekf (defaults)").
 BROAD_RANGES = dict(gyro_range=np.radians(2000.0), accel_range=16 * 9.80665)
-# Tuned on these twelve trials (see tune_ekf_broad.py for the search and its table).
-TUNED = dict(BROAD_RANGES, norm_gain=0.0)
+# Tuned on these trials (full-trial runs of 01, 10, 15, 21; see the package README):
+# no norm-based inflation, slower low-pass, faster Kalman correction (larger gyro noise).
+TUNED = dict(BROAD_RANGES, norm_gain=0.0, accel_lowpass_tau_s=2.5, gyro_noise_density=5e-4)
 
 
 def load_trial(path):

@@ -6,7 +6,8 @@
 Starts ``python -m ekf_fusion.ekf_node`` in namespace /shank_r as its own process (as
 ``ros2 run`` would), latches a calibration, publishes synthetic raw samples (slow swinging
 motion, exact gravity) in real time from this process, and reads the node's CPU time
-(user + system, /proc/PID/stat) over the feeding window only (start-up excluded). Prints
+(user + system, /proc/PID/stat) over the feeding window only (start-up and a warm-up until
+the first imu/data excluded). Prints
 a table: rate, samples sent, imu/data received, CPU % of one core, CPU µs per sample.
 Linux only (/proc). Keep ROS_DOMAIN_ID / ROS_AUTOMATIC_DISCOVERY_RANGE set by the caller.
 """
@@ -61,17 +62,32 @@ def measure(rate_hz: float, seconds: float):
         ns_to_stamp(int(0.1e9), msg.header.stamp)
         rotation_to_quaternion_msg(Rotation.identity(), msg.transform.rotation)
         cal.publish(msg)
-        time.sleep(1.0)  # let the process settle before measuring
+        # Warm-up, not measured: rest samples until the node publishes (discovery on both
+        # sides done, filter initialised, calibration applied).
+        warm = 0
+        deadline = time.monotonic() + 30.0
+        while not received:
+            m = Imu()
+            ns_to_stamp(int(warm / rate_hz * 1e9), m.header.stamp)
+            m.header.frame_id = "shank_r_imu"
+            m.linear_acceleration.z = G
+            raw.publish(m)
+            warm += 1
+            executor.spin_once(timeout_sec=1.0 / rate_hz)
+            if time.monotonic() > deadline:
+                raise RuntimeError("ekf_node published nothing within 30 s of warm-up")
+        received.clear()
         n = int(rate_hz * seconds)
         cpu0, wall0 = cpu_seconds(proc.pid), time.monotonic()
         for i in range(n):
             t = i / rate_hz
-            # Still for 1 s (initialisation), then a 1 Hz swing of ±30° about y.
+            stamp_s = (warm + i) / rate_hz
+            # Still for 1 s, then a 1 Hz swing of ±30° about y.
             angle = 0.0 if t < 1.0 else np.radians(30.0) * np.sin(2 * np.pi * (t - 1.0))
             rate = 0.0 if t < 1.0 else np.radians(30.0) * 2 * np.pi * np.cos(2 * np.pi * (t - 1.0))
             a = Rotation.from_euler("y", angle).inv().apply([0.0, 0.0, G])
             m = Imu()
-            ns_to_stamp(int(t * 1e9), m.header.stamp)
+            ns_to_stamp(int(stamp_s * 1e9), m.header.stamp)
             m.header.frame_id = "shank_r_imu"
             m.orientation_covariance[0] = -1.0
             m.angular_velocity.y = float(rate)
@@ -82,7 +98,7 @@ def measure(rate_hz: float, seconds: float):
             if sleep > 0:
                 time.sleep(sleep)
         end = time.monotonic() + 2.0
-        while len(received) < n - int(rate_hz) and time.monotonic() < end:
+        while len(received) < n and time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
         cpu1, wall1 = cpu_seconds(proc.pid), time.monotonic()
         cpu = cpu1 - cpu0

@@ -25,9 +25,10 @@ from sensor_msgs.msg import Imu
 from ekf_fusion.filter import EkfParameters, OrientationEkf, SampleStatus
 from ekf_fusion.segment_frame import OrientationHistory, SegmentFrame
 from imu_driver import contract
+from imu_driver.rotations import wxyz_to_xyzw
 from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, DiagnosticsPublisher, ParameterError,
                                    declare, quaternion_msg_to_rotation, refuse_read_only_changes,
-                                   rotation_to_quaternion_msg, stamp_to_ns)
+                                   stamp_to_ns)
 
 # ROS parameter name -> (EkfParameters field, description with units, min, max).
 _FILTER_PARAMETERS = {
@@ -179,14 +180,15 @@ class EkfNode(Node):
         out = Imu()
         out.header.stamp = raw.header.stamp
         out.header.frame_id = self.segment
-        rotation_to_quaternion_msg(self.frame.world_from_segment(q_ekfworld_sensor), out.orientation)
+        o = out.orientation
+        o.x, o.y, o.z, o.w = (float(v) for v in wxyz_to_xyzw(self.frame.world_from_segment_wxyz(q_ekfworld_sensor)))
         cov = self.frame.covariance_in_world(self.ekf.attitude_covariance_world())
         out.orientation_covariance = [float(v) for v in cov.ravel()]
         rate = self.frame.vector_in_segment(gyro - self.ekf.bias)
         acc = self.frame.vector_in_segment(accel)
         out.angular_velocity.x, out.angular_velocity.y, out.angular_velocity.z = (float(v) for v in rate)
         out.linear_acceleration.x, out.linear_acceleration.y, out.linear_acceleration.z = (float(v) for v in acc)
-        r = self.frame.segment_from_sensor.as_matrix()
+        r = self.frame.segment_from_sensor_matrix
         out.angular_velocity_covariance = _rotated_covariance(raw.angular_velocity_covariance, r)
         out.linear_acceleration_covariance = _rotated_covariance(raw.linear_acceleration_covariance, r)
         self.pub.publish(out)

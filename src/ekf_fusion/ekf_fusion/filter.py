@@ -40,6 +40,9 @@ import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
+# Imported here, not at the first sample: scipy.signal takes ~1 s to import, long enough to
+# overflow a live node's input queue.
+from scipy.signal import butter, lfilter_zi
 
 __all__ = ["EkfParameters", "OrientationEkf", "run_filter", "SampleStatus", "RestDetector",
            "quat_multiply", "quat_from_rotvec", "quat_to_matrix", "tilt_quaternion_from_accel"]
@@ -249,7 +252,6 @@ class InertialAccelFilter:
         self.q_inertial_sensor = None
 
     def _coefficients(self, rate_hz: float):
-        from scipy.signal import butter, lfilter_zi
         fc = math.sqrt(2.0) / (2.0 * math.pi * self.tau_s)
         wn = min(fc / (0.5 * rate_hz), 0.99)
         b, a = butter(2, wn)

@@ -22,6 +22,7 @@ from collections import deque
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from ekf_fusion.filter import quat_multiply
 from imu_driver.rotations import heading_of, rotation_from_wxyz, rotation_to_wxyz
 
 __all__ = ["OrientationHistory", "SegmentFrame", "ReferenceLookup"]
@@ -90,6 +91,7 @@ class SegmentFrame:
             segment_from_sensor = rotation_from_wxyz(np.asarray(segment_from_sensor, dtype=float))
         self.segment_from_sensor = segment_from_sensor
         self.sensor_from_segment = segment_from_sensor.inv()
+        self.segment_from_sensor_matrix = segment_from_sensor.as_matrix()  # 3×3, sensor → segment
         self.reference_time = float(reference_time)
         self.heading_offset = None  # rad
         self.lookup = ReferenceLookup.EMPTY
@@ -120,6 +122,10 @@ class SegmentFrame:
         self.heading_offset = float(heading_of(segment_in_ekfworld))
         self.lookup = how
         self._correction = Rotation.from_euler("z", -self.heading_offset)
+        # Per-sample fast path (the node calls it at the sample rate; scipy costs ~10 µs a call).
+        self._correction_wxyz = rotation_to_wxyz(self._correction)
+        self._sensor_from_segment_wxyz = rotation_to_wxyz(self.sensor_from_segment)
+        self._correction_matrix = self._correction.as_matrix()
 
     def world_from_segment(self, ekfworld_from_sensor) -> Rotation:
         """``Rz(−h) · q_ekfworld_sensor · q_segment_sensor⁻¹`` (Rotation, one or N)."""
@@ -130,13 +136,19 @@ class SegmentFrame:
         return self._correction * ekfworld_from_sensor * self.sensor_from_segment
 
     def world_from_segment_wxyz(self, q_ekfworld_sensor_wxyz) -> np.ndarray:
-        return rotation_to_wxyz(self.world_from_segment(q_ekfworld_sensor_wxyz))
+        """Same as :meth:`world_from_segment` for one (4,) w,x,y,z quaternion, returned (4,), w ≥ 0."""
+        if not self.resolved:
+            raise RuntimeError("SegmentFrame.resolve() has not found the reference estimate yet")
+        q = quat_multiply(quat_multiply(self._correction_wxyz, np.asarray(q_ekfworld_sensor_wxyz, dtype=float)),
+                          self._sensor_from_segment_wxyz)
+        q /= np.sqrt(q @ q)
+        return -q if q[0] < 0.0 else q
 
     def covariance_in_world(self, attitude_cov_ekfworld: np.ndarray) -> np.ndarray:
         """Rotate a 3×3 attitude covariance about EKF-world axes to ``world`` axes (rad²)."""
-        rz = self._correction.as_matrix()
+        rz = self._correction_matrix
         return rz @ attitude_cov_ekfworld @ rz.T
 
     def vector_in_segment(self, v_sensor: np.ndarray) -> np.ndarray:
         """A sensor-frame vector (e.g. rate, specific force) expressed in the segment frame."""
-        return self.segment_from_sensor.apply(v_sensor)
+        return self.segment_from_sensor_matrix @ np.asarray(v_sensor, dtype=float)

@@ -76,3 +76,14 @@ def test_vectors_and_covariance_rotate_with_the_frames():
     frame.resolve_with(Rotation.from_euler("z", 180.0, degrees=True))  # segment headed 90°
     cov = np.diag([1.0, 2.0, 3.0])
     np.testing.assert_allclose(frame.covariance_in_world(cov), np.diag([2.0, 1.0, 3.0]), atol=1e-12)
+
+
+def test_fast_path_matches_rotation_path():
+    t, _, seg_from_sensor, ekf_sensor = make_truth(n=50)
+    frame = SegmentFrame(rotation_to_wxyz(seg_from_sensor), 0.0)
+    frame.resolve_with(ekf_sensor[0])
+    slow = rotation_to_wxyz(frame.world_from_segment(ekf_sensor))
+    fast = np.array([frame.world_from_segment_wxyz(q) for q in rotation_to_wxyz(ekf_sensor)])
+    np.testing.assert_allclose(fast, slow, atol=1e-12)
+    v = np.array([0.3, -1.0, 2.0])
+    np.testing.assert_allclose(frame.vector_in_segment(v), seg_from_sensor.apply(v), atol=1e-12)

@@ -117,6 +117,11 @@ def run_node(node_factory, args=None) -> int:
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # A SIGINT/SIGTERM while the node is still being built shuts the context down
+        # under it (rclpy raises from whatever call it was in): that is a normal stop.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()

@@ -29,11 +29,11 @@ Heading correction (see the package README for the measured effect):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from imu_driver.contract import (JOINTS, SIDES, check_segment, joint_names, joint_rotation_to_angles,
+from imu_driver.contract import (SIDES, check_segment, joint_names, joint_rotation_to_angles,
                                  joint_segments)
 from imu_driver.rotations import Rotation, rotation_from_wxyz, rotation_to_wxyz
 

@@ -14,9 +14,10 @@ Pairing (depends only on stamps, so a replay pairs as the live run did):
 * an instant is published, oldest first, as soon as every segment has either
   delivered its sample or delivered a newer one (RELIABLE delivery is in order per
   publisher, so the older one will not come), or the segment is known absent;
-* otherwise it is published ``deadline_s`` after its first sample arrived, with the
-  joints of the missing segments NaN; a segment that missed a deadline is *absent*
-  and no longer waited for until it sends again;
+* otherwise it is published ``deadline_s`` (to 1.5 x ``deadline_s``: two-phase timer
+  check) after its first sample arrived, with the joints of the missing segments NaN;
+  a segment that missed a deadline is *absent* and no longer waited for until it
+  sends again;
 * a sample for an instant already published is dropped and counted (lagging).
 """
 from __future__ import annotations
@@ -25,7 +26,6 @@ import math
 import sys
 import time
 
-import rclpy  # noqa: F401  (the node needs an rclpy context; run_node initialises it)
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState
@@ -91,12 +91,6 @@ class JointAngleNode(Node):
                                    "published with that segment's joints NaN (after deadline_s to "
                                    "1.5 x deadline_s); about 1.2 sample periods.",
                                    min_value=0.001, max_value=1.0)
-        self._late_after = declare(
-            self, "late_after_instants", 1,
-            "A segment is late for an instant once every other segment has delivered this many "
-            "newer instants (stamp evidence, robust to a busy CPU and the same in a replay); 0 "
-            "leaves only deadline_s. Raise it when boards' streams jitter by more than a period.",
-            min_value=0, max_value=100)
         sigma_deg = declare(self, "orientation_sigma_deg", 1.0,
                             "1-sigma inclination error (deg) of an input orientation whose "
                             "orientation_covariance is unknown (-1), for the published uncertainty.",
@@ -171,8 +165,6 @@ class JointAngleNode(Node):
                 self.destroy_timer(self._timer)
                 self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
                 self._timer_armed = True
-            elif p.name == "late_after_instants":
-                self._late_after = int(p.value)
             elif p.name == "max_uncertainty_deg":
                 self._max_sigma = math.radians(float(p.value))
         return SetParametersResult(successful=True)
@@ -288,7 +280,7 @@ class JointAngleNode(Node):
             waiting = [s for s in self._segments
                        if s not in inst.samples and not self._state[s].absent and self._state[s].newest_ns <= limit]
             if waiting:
-                if not (timeouts and inst.overdue) and not self._others_ahead(inst, waiting):
+                if not (timeouts and inst.overdue):
                     return
                 for s in waiting:
                     st = self._state[s]
@@ -300,21 +292,6 @@ class JointAngleNode(Node):
                         throttle_duration_sec=5.0)
             self._pending.pop(0)
             self._publish(inst, now)
-
-    def _others_ahead(self, inst: _Instant, waiting) -> bool:
-        """True when the other segments have delivered ``late_after_instants`` newer instants."""
-        if self._late_after <= 0:
-            return False
-        needed = [s for s in self._segments if s not in waiting and not self._state[s].absent]
-        if not needed:
-            return False
-        ahead = 0
-        for other in self._pending[1:]:
-            if all(s in other.samples for s in needed):
-                ahead += 1
-                if ahead >= self._late_after:
-                    return True
-        return False
 
     # --- output --------------------------------------------------------------------------
     def _publish(self, inst: _Instant, now: float) -> None:

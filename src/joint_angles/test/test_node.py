@@ -230,3 +230,36 @@ def test_a_board_with_a_wild_stamp_is_rejected_without_stalling_the_others(harne
             assert math.isnan(msg.position[knee])
         elif k > bad[-1] + 1:
             assert math.isfinite(msg.position[knee]), k
+
+
+def test_live_output_equals_offline_reprocessing_sample_for_sample(harness):
+    """With heading correction acting (drifting headings, hip rotation), node = compute_batch."""
+    from joint_angles.core import JointAngleEstimator
+    make_node(harness, deadline_s=0.5)
+    harness.imu_publishers(RIGHT_LEG_SEGMENTS)
+    harness.record(diagnostics=False)
+    harness.start()
+    harness.wait_matched()
+    n = 120
+    t = np.arange(n) * 0.01
+    w = 2 * np.pi / 1.1
+    pelvis = Rotation.from_euler("z", (0.2 + 0.01 * t)[:, None])                    # drifting heading
+    hip = np.stack([0.4 * np.sin(w * t), 0.05 * np.cos(w * t), 0.1 + 0.05 * np.sin(w * t)], -1)
+    thigh = Rotation.from_euler("z", (-0.02 * t)[:, None]) * pelvis * angles_to_joint_rotation("hip", "r", hip)
+    shank = thigh * angles_to_joint_rotation("knee", "r", np.stack([0.6 + 0.5 * np.sin(w * t), 0 * t, 0 * t], -1))
+    foot = shank * angles_to_joint_rotation("ankle", "r", np.stack([0.1 * np.sin(w * t), 0 * t, 0 * t], -1))
+    ori = {"pelvis": pelvis, "thigh_r": thigh, "shank_r": shank, "foot_r": foot}
+    for k in range(n):
+        for seg in RIGHT_LEG_SEGMENTS:
+            harness.publish(seg, T0_NS + k * PERIOD_NS, ori[seg][k])
+        time.sleep(0.002)
+    assert harness.wait_for(lambda: len(harness.joint_states) >= n, timeout=10.0)
+    live = np.array([m.position for _, m in harness.received()])
+    stamps = (T0_NS + np.arange(n) * PERIOD_NS) * 1e-9
+    offline = JointAngleEstimator(RIGHT_LEG_SEGMENTS).compute_batch(stamps, ori).angles
+    assert live.shape == offline.shape
+    np.testing.assert_allclose(live, offline, atol=1e-9, rtol=0)
+    # ... and the correction did act (the hip rotation differs from the uncorrected one).
+    from imu_driver.contract import joint_angles_from_orientations
+    raw = joint_angles_from_orientations(ori)["hip_rotation_r"]
+    assert np.max(np.abs(live[:, 2] - raw)) > 1e-4

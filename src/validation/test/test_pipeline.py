@@ -127,6 +127,34 @@ def test_output_bag_is_a_complete_rosbag2(reprocessed):
         list(o.q_xyzw[first])
 
 
+def test_reprocessing_a_reprocessed_bag_reproduces_it(reprocessed, tmp_path):
+    """The output bag holds raw + calibration + imu/data + joint_angles: rerun with its calibration,
+    the joint angles come out identical and no loss is reported."""
+    res, out = reprocessed
+    again = run_pipeline(out / "bag", None, PipelineConfig(use_recorded_calibration=True))
+    assert again.notes == []
+    np.testing.assert_array_equal(again.joint_angles.stamps_ns, res.joint_angles.stamps_ns)
+    np.testing.assert_array_equal(again.joint_angles.positions, res.joint_angles.positions)
+    # drop 3 raw samples of one segment: the loss is reported, not hidden
+    from validation import pipeline
+    session = pipeline.load_session(out / "bag")
+    r = session.segments["shank_r"]
+    keep = np.ones(len(r.stamp_ns), bool)
+    keep[np.flatnonzero(res.orientations["shank_r"].published)[[10, 20, 30]]] = False
+    for name in ("stamp_ns", "gyro", "accel", "log_ns", "gyro_cov", "accel_cov"):
+        setattr(r, name, getattr(r, name)[keep])
+    cal = pipeline.find_calibration(session, SEGMENTS, PipelineConfig(use_recorded_calibration=True))
+    ori = {}
+    for seg in SEGMENTS:
+        s = session.segments[seg]
+        params, hist = pipeline.ekf_parameters_for(PipelineConfig(), seg)
+        ori[seg] = pipeline.run_segment(seg, s.stamp_ns, s.gyro, s.accel, params, hist, cal.calibrations_of(seg))
+        ori[seg].stamp_ns = s.stamp_ns
+    ja = pipeline.compute_joint_angles(ori, SEGMENTS, {}, {s: session.segments[s].log_ns for s in SEGMENTS})
+    notes = pipeline.live_differences(session, SEGMENTS, ori, ja)
+    assert any(n.startswith("shank_r: the live graph lost samples (the recorder missed 3") for n in notes), notes
+
+
 def test_csv_columns_and_values(reprocessed):
     res, out = reprocessed
     lines = (out / "angles.csv").read_text().splitlines()

@@ -106,6 +106,7 @@ def test_reprocess_reproduces_live_joint_angles(tmp_path):
     assert len(live_stamps) > 200
 
     res = run_pipeline(bag, tmp_path / "reprocessed", PipelineConfig(use_recorded_calibration=True))
+    assert res.notes == [], res.notes  # nothing was lost live: no warning
     ja = res.joint_angles
     assert ja.names == live_names
     assert ja.stamps_ns[0] == live_stamps[0], "the pipeline starts at another instant than the live node"

@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
+import subprocess
 import sys
 import time
 
@@ -54,13 +56,95 @@ def _progress_line(rig, mon, n_segments, wall_s):
             f"(valid {mon.valid_angles:6d})  knee_r {knee_txt}  wall {wall_s:5.1f} s")
 
 
+def calibrate_simulated_boards(directory, segments, board_ids, seed, rate_hz, accel_range_g=8, gyro_range_dps=1000,
+                               local_gravity_mps2=9.81):
+    """The lab's once-per-board step, on the simulated boards: six-position recordings
+    (``Mpu6050Model.simulate_six_position``) fitted by ``calibration.sensor_model`` and
+    written as ``board_<id>.yaml``, the files the bridges apply."""
+    from calibration.board_file import write_board_file
+    from calibration.sensor_model import fit_six_position, positions_from_stream
+    from imu_driver.firmware import mpu6050
+    from imu_driver.simulation import Mpu6050Model
+
+    # The same boards the simulated rig uses (imu_driver.simulated_rig.session_source).
+    model = Mpu6050Model(accel_range_g=accel_range_g, gyro_range_dps=gyro_range_dps,
+                         dlpf_cfg=mpu6050.dlpf_for_rate(int(round(rate_hz))), sync=True, seed=seed)
+    os.makedirs(directory, exist_ok=True)
+    for seg in segments:
+        rec = model.simulate_six_position(seed=seed, segment=seg, gravity_mps2=local_gravity_mps2)
+        accel, gyro = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
+        positions = positions_from_stream(accel, gyro, rec.rate_hz)
+        fit = fit_six_position(positions, g=local_gravity_mps2)
+        write_board_file(os.path.join(directory, f"board_{board_ids[seg]}.yaml"), fit, board_ids[seg],
+                         accel_range_g, gyro_range_dps, segment=seg, positions=positions)
+
+
+_STATUS = re.compile(r"phase (\S+) ([\d.]+)/([\d.]+) s")
+
+
+class _RigProgress:
+    """The simulated rig's progress, from its node (composed) or its ``rig/status`` topic."""
+
+    def __init__(self, node=None, rig=None):
+        self.rig = rig
+        self.phase, self.done, self.total = "starting", 0.0, float("inf")
+        if rig is None:
+            from std_msgs.msg import String
+            node.create_subscription(String, "rig/status", self._on_status, 10)
+
+    def _on_status(self, msg):
+        m = _STATUS.search(msg.data)
+        if m:
+            self.phase, self.done, self.total = m.group(1), float(m.group(2)), float(m.group(3))
+
+    def progress(self):
+        return self.rig.progress() if self.rig is not None else (self.phase, self.done, self.total)
+
+
+def _spawn_stages(cfg, out, segs, ns):
+    """The graph as three processes (rig, fusion, recorder), so it uses both cores."""
+    base = [sys.executable, "-m", "validation.graph", "--segments", ",".join(segs),
+            "--channel", cfg.channel, "--rate", str(cfg.rate_hz)]
+    logs, procs = {}, {}
+    plan = [
+        ("record", ["--stages", "record", "--record", cfg.record, "--subject", cfg.subject_id,
+                    "--session", cfg.session_id]),
+        ("fusion", ["--stages", "calibration,ekf,joint_angles", "--session-file", cfg.session_file]),
+        # The boards start once the recorder, the calibration and the EKF listen.
+        ("rig", ["--stages", "rig", "--sim", "--sensor-calibration-dir", cfg.sensor_calibration_dir, "--seed", str(cfg.sim_seed), "--walk", str(cfg.sim_walk_s),
+                 "--real-time-factor", str(cfg.sim_real_time_factor), "--ground-truth", cfg.ground_truth_csv,
+                 "--wait-subscribers", "3"]),
+    ]
+    for name, extra in plan:
+        logs[name] = open(os.path.join(out, f"{name}.log"), "w")
+        procs[name] = subprocess.Popen(base + extra, stdout=logs[name], stderr=subprocess.STDOUT,
+                                       env=dict(os.environ))
+    return procs, logs
+
+
+def _stop_stages(procs, logs):
+    import signal
+    # Rig first (no new data), then fusion, the recorder last so it keeps the tail.
+    for name in ("rig", "fusion", "record"):
+        p = procs.get(name)
+        if p is not None and p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    for f in logs.values():
+        f.close()
+    return {name: p.returncode for name, p in procs.items()}
+
+
 def main(args=None) -> None:
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.utilities import remove_ros_args
 
     from imu_driver.ros_common import ParameterError, default_environment
-    from validation.graph import DEFAULT_BOARD_IDS, GraphConfig, build_graph, shutdown_graph
+    from validation.graph import DEFAULT_BOARD_IDS, GraphConfig, build_graph, make_executor, shutdown_graph
 
     argv = sys.argv if args is None else args
     parser = argparse.ArgumentParser(prog="ros2 run validation demo", description=__doc__.split("\n\n")[0])
@@ -71,6 +155,9 @@ def main(args=None) -> None:
     parser.add_argument("--rate", type=float, default=100.0, help="board sample rate, Hz (default 100)")
     parser.add_argument("--real-time-factor", type=float, default=1.0,
                         help="simulated seconds per wall-clock second (default 1: real time)")
+    parser.add_argument("--composed", action="store_true",
+                        help="run every node in this one process (default: rig, fusion and recorder "
+                             "as three processes, which uses both cores)")
     parser.add_argument("--out", default="", help="output directory (default bags/demo_<date>_<time>)")
     ns = parser.parse_args(remove_ros_args(argv)[1:])
     segs = contract.SEGMENTS if ns.segments == "all" else tuple(s.strip() for s in ns.segments.split(","))
@@ -80,7 +167,7 @@ def main(args=None) -> None:
     except ValueError as exc:
         parser.exit(2, f"error: --segments: {exc}\n")
     root = os.environ.get("MARCHA_ROOT", os.getcwd())
-    out = ns.out or os.path.join(root, "bags", time.strftime("demo_%Y%m%d_%H%M%S"))
+    out = os.path.abspath(ns.out or os.path.join(root, "bags", time.strftime("demo_%Y%m%d_%H%M%S")))
     if os.path.exists(os.path.join(out, "bag")):
         parser.exit(2, f"error: {out}/bag exists already; choose another --out\n")
     os.makedirs(out, exist_ok=True)
@@ -90,27 +177,38 @@ def main(args=None) -> None:
                       sim_seed=ns.seed, sim_walk_s=ns.walk, sim_real_time_factor=ns.real_time_factor,
                       ground_truth_csv=truth, record=bag, session_file=os.path.join(out, "calibration.yaml"),
                       subject_id=f"sim{ns.seed:03d}", session_id=os.path.basename(out),
-                      channel=f"marcha-demo-{os.getpid()}")
+                      channel=f"marcha-demo-{os.getpid()}",
+                      sensor_calibration_dir=os.path.join(out, "boards"))
+
+    print(f"  sensor calibration of the simulated boards (six positions each) -> {cfg.sensor_calibration_dir}/",
+          flush=True)
+    calibrate_simulated_boards(cfg.sensor_calibration_dir, segs, cfg.board_ids, ns.seed, ns.rate)
 
     default_environment()
     rclpy.init(args=argv)
-    nodes = {}
+    nodes, procs, logs = {}, {}, {}
+    mon = None
+    print(f"marcha demo: simulated subject {ns.seed}, segments {', '.join(segs)}, {ns.rate:g} Hz, "
+          f"{'one process' if ns.composed else 'three processes'}, DDS domain "
+          f"{os.environ.get('ROS_DOMAIN_ID', '0')} on {os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}", flush=True)
+    print(f"  writing {out}/", flush=True)
     try:
-        try:
-            nodes = build_graph(cfg)
-        except ParameterError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            sys.exit(2)
         monitor_node = rclpy.create_node("demo_monitor")
         mon = _Monitor(monitor_node, segs)
-        executor = SingleThreadedExecutor()
-        for node in list(nodes.values()) + [monitor_node]:
-            executor.add_node(node)
-        rig = nodes["pyboard_sim"].rig
-        print(f"marcha demo: simulated subject {ns.seed}, segments {', '.join(segs)}, {ns.rate:g} Hz, "
-              f"DDS domain {os.environ.get('ROS_DOMAIN_ID', '0')} on {os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}",
-              flush=True)
-        print(f"  writing {out}/", flush=True)
+        executor = make_executor()
+        if ns.composed:
+            try:
+                nodes = build_graph(cfg)
+            except (ParameterError, ValueError) as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                sys.exit(2)
+            for node in nodes.values():
+                executor.add_node(node)
+            rig = _RigProgress(rig=nodes["pyboard_sim"].rig)
+        else:
+            rig = _RigProgress(node=monitor_node)
+            procs, logs = _spawn_stages(cfg, out, segs, ns)
+        executor.add_node(monitor_node)
         t_start = time.monotonic()
         next_line = t_start
         tty = sys.stdout.isatty()
@@ -124,8 +222,16 @@ def main(args=None) -> None:
             _, done, total = rig.progress()
             if done >= total:
                 break
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            if dead:
+                print(f"\nerror: the {', '.join(dead)} process ended early; see {out}/{dead[0]}.log",
+                      file=sys.stderr)
+                break
+            if now - t_start > 60.0 and done == 0.0:
+                print(f"\nerror: the simulated rig has not started after 60 s; see {out}/rig.log", file=sys.stderr)
+                break
         # Let the last samples drain through the graph before the recorder closes.
-        t_end = time.monotonic() + 1.0
+        t_end = time.monotonic() + 1.5
         while time.monotonic() < t_end:
             executor.spin_once(timeout_sec=0.05)
         print(("\r" if tty else "") + _progress_line(rig, mon, len(segs), time.monotonic() - t_start), flush=True)
@@ -133,15 +239,23 @@ def main(args=None) -> None:
         print("\ninterrupted: closing the bag", file=sys.stderr)
     finally:
         shutdown_graph(nodes)
+        codes = _stop_stages(procs, logs)
         if rclpy.ok():
             rclpy.shutdown()
-
-    if mon.valid_angles == 0:
-        print("error: no valid joint angles arrived on joint_angles; see the log above", file=sys.stderr)
+    failed = {n: c for n, c in codes.items() if c not in (0, None)}
+    if failed:
+        print(f"warning: process exit codes {failed}; logs in {out}/", file=sys.stderr)
+    if mon is None or mon.valid_angles == 0:
+        print("error: no valid joint angles arrived on joint_angles; see the logs above", file=sys.stderr)
         sys.exit(1)
-    from validation.compare import format_summary_table, run_compare
+    from validation.compare import CompareError, format_summary_table, run_compare
     print(f"\ncomparing {bag} with the simulator's ground truth {truth}", flush=True)
-    summary = run_compare(bag, truth, os.path.join(out, "report"), reference_format="auto")
+    try:
+        # One clock for rig and truth here, so the lag search only needs to cover filter delays.
+        summary = run_compare(bag, truth, os.path.join(out, "report"), reference_format="auto", max_lag_s=0.5)
+    except CompareError as exc:
+        print(f"error: comparison failed: {exc}", file=sys.stderr)
+        sys.exit(1)
     print(format_summary_table(summary))
     print(f"\nbag: {bag}\nreport: {os.path.join(out, 'report', 'summary.md')}")
 

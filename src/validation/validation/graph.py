@@ -15,12 +15,15 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import time
 from dataclasses import dataclass, field
 
 from imu_driver import contract
 
 DEFAULT_BOARD_IDS = {seg: i + 1 for i, seg in enumerate(contract.SEGMENTS)}
+STAGES = ("rig", "calibration", "ekf", "joint_angles", "record")
 
 
 @dataclass
@@ -42,13 +45,50 @@ class GraphConfig:
     subject_id: str = ""
     session_id: str = ""
     sensor_calibration_dir: str = ""
+    stages: tuple = STAGES
+    # Rig stage: before the simulated boards start, wait (bounded) until every bridge's
+    # imu/data_raw has this many subscribers, so a recorder in another process misses nothing.
+    wait_subscribers: int = 0
+    wait_subscribers_timeout_s: float = 20.0
+
+
+def _wait_for_subscribers(nodes: dict, segs, count: int, timeout_s: float, context=None) -> None:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = SingleThreadedExecutor(context=context)
+    for n in nodes.values():
+        ex.add_node(n)
+    bridges = [nodes[f"{seg}/can_bridge"] for seg in segs]
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline and rclpy.ok(context=context):
+            if all(b.count_subscribers(f"/{seg}/{contract.TOPIC_IMU_RAW}") >= count for b, seg in zip(bridges, segs)):
+                # The graph cache sees a subscriber before DDS has fully matched its reader:
+                # give the match a moment so the first samples are not lost.
+                settle = time.monotonic() + 1.0
+                while time.monotonic() < settle:
+                    ex.spin_once(timeout_sec=0.05)
+                return
+            ex.spin_once(timeout_sec=0.05)
+        have = {seg: b.count_subscribers(f"/{seg}/{contract.TOPIC_IMU_RAW}") for b, seg in zip(bridges, segs)}
+        bridges[0].get_logger().warning(f"starting the rig without all subscribers after {timeout_s:g} s: {have}")
+    finally:
+        for n in nodes.values():
+            ex.remove_node(n)
+        ex.shutdown(timeout_sec=0.1)
 
 
 def build_graph(cfg: GraphConfig, context=None) -> dict:
-    """Instantiate every node of the graph. Returns name → node, in start order.
+    """Instantiate the nodes of ``cfg.stages``. Returns name → node, in start order.
 
-    Raises ``ParameterError`` (from the node that refused) on a bad configuration.
+    Stages: ``rig`` (the bridges, plus the simulated boards with ``cfg.sim``),
+    ``calibration``, ``ekf``, ``joint_angles``, ``record``. Raises ``ParameterError``
+    (from the node that refused) on a bad configuration.
     """
+    unknown = set(cfg.stages) - set(STAGES)
+    if unknown:
+        raise ValueError(f"unknown stage(s) {', '.join(sorted(unknown))}; stages are {', '.join(STAGES)}")
     from rclpy.parameter import Parameter
 
     from calibration.calibration_node import CalibrationNode
@@ -63,20 +103,23 @@ def build_graph(cfg: GraphConfig, context=None) -> dict:
     ids = [int(cfg.board_ids[s]) for s in segs]
     nodes = {}
     common = {} if context is None else {"context": context}
-    for seg, bid in zip(segs, ids):
+    for seg, bid in zip(segs, ids) if "rig" in cfg.stages else ():
         over = [P("board_id", bid), P("interface", cfg.interface), P("channel", cfg.channel),
                 P("expected_rate_hz", float(cfg.rate_hz))]
         if cfg.sensor_calibration_dir:
-            over.append(P("sensor_calibration_file", f"{cfg.sensor_calibration_dir}/{bid}.yaml"))
+            over.append(P("sensor_calibration_file", os.path.join(cfg.sensor_calibration_dir, f"board_{bid}.yaml")))
         nodes[f"{seg}/can_bridge"] = CanBridgeNode(namespace=f"/{seg}", parameter_overrides=over, **common)
-    cal_over = [P("segments", segs)]
-    if cfg.session_file:
-        cal_over.append(P("session_file", cfg.session_file))
-    nodes["calibration_node"] = CalibrationNode(parameter_overrides=cal_over, **common)
-    for seg in segs:
-        nodes[f"{seg}/ekf_node"] = EkfNode(namespace=f"/{seg}", **common)
-    nodes["joint_angle_node"] = JointAngleNode(parameter_overrides=[P("segments", segs)], **common)
-    if cfg.record:
+    if "calibration" in cfg.stages:
+        cal_over = [P("segments", segs)]
+        if cfg.session_file:
+            cal_over.append(P("session_file", cfg.session_file))
+        nodes["calibration_node"] = CalibrationNode(parameter_overrides=cal_over, **common)
+    if "ekf" in cfg.stages:
+        for seg in segs:
+            nodes[f"{seg}/ekf_node"] = EkfNode(namespace=f"/{seg}", **common)
+    if "joint_angles" in cfg.stages:
+        nodes["joint_angle_node"] = JointAngleNode(parameter_overrides=[P("segments", segs)], **common)
+    if cfg.record and "record" in cfg.stages:
         from validation.record import RecorderNode
         rec_over = [P("output", cfg.record), P("segments", segs), P("board_ids", ids),
                     P("subject_id", cfg.subject_id), P("session_id", cfg.session_id)]
@@ -85,7 +128,9 @@ def build_graph(cfg: GraphConfig, context=None) -> dict:
         nodes["record"] = RecorderNode(parameter_overrides=rec_over, **common)
     # The simulated rig starts sending at construction: build it last, once every
     # bridge listens on the bus.
-    if cfg.sim:
+    if cfg.sim and "rig" in cfg.stages:
+        if cfg.wait_subscribers > 0:
+            _wait_for_subscribers(nodes, segs, cfg.wait_subscribers, cfg.wait_subscribers_timeout_s, context)
         from imu_driver.pyboard_sim_node import PyboardSimNode
         nodes["pyboard_sim"] = PyboardSimNode(parameter_overrides=[
             P("interface", cfg.interface), P("channel", cfg.channel), P("segments", segs),
@@ -104,6 +149,16 @@ def shutdown_graph(nodes: dict) -> None:
         node.destroy_node()
 
 
+def make_executor(context=None):
+    """The executor that spins a composed graph: one thread, so callbacks never race.
+
+    (rclpy.experimental.EventsExecutor of Jazzy's rclpy 7.1 was tried: timers and
+    subscriptions did not fire with these nodes.)
+    """
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor(context=context)
+
+
 def add_graph_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--segments", default=",".join(contract.RIGHT_LEG_SEGMENTS),
                         help="comma-separated segments worn (default: pelvis and right leg; 'all' for both legs)")
@@ -114,7 +169,9 @@ def add_graph_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=100.0, help="sample rate of the boards, Hz")
     parser.add_argument("--record", default="", help="record the session to this bag directory")
     parser.add_argument("--session-file", default="", help="anatomical calibration YAML to write/reload")
-    parser.add_argument("--sensor-calibration-dir", default="", help="directory of <board_id>.yaml sensor calibrations")
+    parser.add_argument("--sensor-calibration-dir", default="", help="directory of the boards' sensor calibrations, board_<id>.yaml (calibration sensor_calibration)")
+    parser.add_argument("--stages", default=",".join(STAGES),
+                        help=f"comma-separated stages to run in this process (default all: {','.join(STAGES)})")
     parser.add_argument("--subject", default="", help="subject id stored in the bag")
     parser.add_argument("--session", default="", help="session id stored in the bag")
 
@@ -132,12 +189,12 @@ def config_from_args(ns) -> GraphConfig:
     return GraphConfig(segments=segs, board_ids=ids, interface=ns.interface, channel=ns.channel,
                        rate_hz=ns.rate, record=ns.record, session_file=ns.session_file,
                        sensor_calibration_dir=ns.sensor_calibration_dir, subject_id=ns.subject,
-                       session_id=ns.session)
+                       session_id=ns.session, stages=tuple(x.strip() for x in ns.stages.split(",") if x.strip()))
 
 
 def main(args=None) -> None:
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.utilities import remove_ros_args
 
     from imu_driver.ros_common import ParameterError, default_environment
@@ -148,27 +205,36 @@ def main(args=None) -> None:
     parser.add_argument("--sim", action="store_true", help="include the simulated rig (virtual bus)")
     parser.add_argument("--seed", type=int, default=1, help="simulated subject seed")
     parser.add_argument("--walk", type=float, default=30.0, help="simulated walking time, s")
+    parser.add_argument("--real-time-factor", type=float, default=1.0, help="simulated seconds per wall-clock second")
+    parser.add_argument("--ground-truth", default="", help="simulated rig: write the true joint angles to this CSV")
+    parser.add_argument("--wait-subscribers", type=int, default=0,
+                        help="simulated rig: start the boards once each imu/data_raw has this many subscribers")
     ns = parser.parse_args(remove_ros_args(argv)[1:])
     try:
         cfg = config_from_args(ns)
     except ValueError as exc:
         parser.exit(2, f"error: {exc}\n")
     cfg.sim, cfg.sim_seed, cfg.sim_walk_s = ns.sim, ns.seed, ns.walk
+    cfg.sim_real_time_factor, cfg.ground_truth_csv, cfg.wait_subscribers = (
+        ns.real_time_factor, ns.ground_truth, ns.wait_subscribers)
     default_environment()
     rclpy.init(args=argv)
     nodes = {}
     code = 0
     try:
         nodes = build_graph(cfg)
-        executor = SingleThreadedExecutor()
+        executor = make_executor()
         for node in nodes.values():
             executor.add_node(node)
         executor.spin()
-    except ParameterError as exc:
+    except (ParameterError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():  # a signal during construction is a normal stop, anything else is not
+            raise
     finally:
         shutdown_graph(nodes)
         if rclpy.ok():

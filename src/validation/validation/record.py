@@ -148,7 +148,16 @@ class RecorderNode(Node):
         except BagError as exc:
             raise ParameterError(f"parameter 'output': {exc}") from None
         self.bag_path = Path(out)
+        try:
+            self._start(p)
+        except BaseException:
+            # e.g. SIGINT/SIGTERM while starting: leave a finished (empty) bag, not a torn one
+            self.writer.close()
+            raise
+
+    def _start(self, p) -> None:
         self._subs = {}
+        self._skipped = {}   # topic -> why it is not recorded (reported in diagnostics)
         self.counts = {}
         self.error: str = ""
         self._closed = False
@@ -199,7 +208,7 @@ class RecorderNode(Node):
         if self._closed or self.error:
             return
         for name, types in self.get_topic_names_and_types():
-            if name in self._subs or not self._wanted(name):
+            if name in self._subs or name in self._skipped or not self._wanted(name):
                 continue
             if len(types) != 1:
                 self.get_logger().warn(f"topic {name} has several types {types}; not recorded", throttle_duration_sec=10.0)
@@ -209,17 +218,28 @@ class RecorderNode(Node):
                 continue  # only subscribers so far: wait for a publisher to learn its QoS
             pub_qos = [pi.qos_profile for pi in pubs]
             try:
+                cls = self._msg_class(types[0])
+            except (ImportError, AttributeError, ValueError):
+                self._skip(name, f"message type {types[0]} is not installed here")
+                continue
+            try:
                 self.writer.add_topic(name, types[0], [qos_profile_to_dict(q) for q in pub_qos])
             except BagError as exc:
-                self._on_write_error(exc)
-                return
+                if self.writer.failed is not None:
+                    self._on_write_error(exc)
+                    return
+                self._skip(name, exc.problem)  # e.g. no message definition: the other topics go on
+                continue
             qos = matching_qos(name, pub_qos)
             self.counts[name] = 0
             self._subs[name] = self.create_subscription(
-                self._msg_class(types[0]), name, lambda data, topic=name: self._on_message(topic, data),
-                qos, raw=True)
+                cls, name, lambda data, topic=name: self._on_message(topic, data), qos, raw=True)
             self.get_logger().info(f"recording {name} [{types[0]}] ({qos.reliability.name.lower()}, "
                                    f"{qos.durability.name.lower()}, depth {qos.depth})")
+
+    def _skip(self, name: str, why: str) -> None:
+        self._skipped[name] = why
+        self.get_logger().error(f"not recording {name}: {why}")
 
     @staticmethod
     def _msg_class(type_name: str):
@@ -252,8 +272,11 @@ class RecorderNode(Node):
     def _diagnose(self):
         n = sum(self.counts.values())
         values = {"bag": str(self.bag_path), "topics": len(self._subs), "messages": n}
+        values.update({f"skipped {t}": why for t, why in self._skipped.items()})
         if self.error:
             return DiagnosticsPublisher.ERROR, self.error, values
+        if self._skipped:
+            return DiagnosticsPublisher.WARN, f"{len(self._skipped)} topic(s) not recordable", values
         if not self._subs:
             return DiagnosticsPublisher.WARN, "no topic to record yet", values
         return DiagnosticsPublisher.OK, f"recording {len(self._subs)} topics", values
