@@ -8,7 +8,8 @@ Starts ``python -m ekf_fusion.ekf_node`` in namespace /shank_r as its own proces
 motion, exact gravity) in real time from this process, and reads the node's CPU time
 (user + system, /proc/PID/stat) over the feeding window only (start-up and a warm-up until
 the first imu/data excluded). Prints
-a table: rate, samples sent, imu/data received, CPU % of one core, CPU µs per sample.
+a table: rate, samples sent, imu/data received, CPU µs per sample and the resulting
+CPU % of one core at that rate (µs/sample × rate).
 Linux only (/proc). Keep ROS_DOMAIN_ID / ROS_AUTOMATIC_DISCOVERY_RANGE set by the caller.
 """
 from __future__ import annotations
@@ -21,13 +22,15 @@ import time
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TransformStamped
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import Imu
 
-from imu_driver.ros_common import CALIBRATION_QOS, IMU_QOS, ns_to_stamp, rotation_to_quaternion_msg
+from imu_driver.ros_common import (CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, ns_to_stamp,
+                                   rotation_to_quaternion_msg)
 
 G = 9.80665
 
@@ -49,6 +52,13 @@ def measure(rate_hz: float, seconds: float):
     cal = node.create_publisher(TransformStamped, "/shank_r/calibration", CALIBRATION_QOS)
     received = []
     node.create_subscription(Imu, "/shank_r/imu/data", lambda m: received.append(1), IMU_QOS)
+    node_counts = {}
+
+    def on_diagnostics(arr):
+        for st in arr.status:
+            if st.name.startswith("shank_r/ekf_node"):
+                node_counts.update({kv.key: kv.value for kv in st.values})
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, DIAGNOSTICS_QOS)
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)
     try:
@@ -97,12 +107,16 @@ def measure(rate_hz: float, seconds: float):
             sleep = wall0 + (i + 1) / rate_hz - time.monotonic()
             if sleep > 0:
                 time.sleep(sleep)
-        end = time.monotonic() + 2.0
+        end = time.monotonic() + 10.0
         while len(received) < n and time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
         cpu1, wall1 = cpu_seconds(proc.pid), time.monotonic()
         cpu = cpu1 - cpu0
-        return n, len(received), 100.0 * cpu / (wall1 - wall0), 1e6 * cpu / n
+        # CPU % of one core the node needs at this rate = CPU per sample × rate (the wall time
+        # also holds the catch-up after feeding, so cpu/wall would understate it).
+        print(f"  {rate_hz:.0f} Hz: node diagnostics say samples={node_counts.get('samples')} "
+              f"published={node_counts.get('published')} (warm-up {warm} included)", file=sys.stderr)
+        return n, len(received), 100.0 * cpu / n * rate_hz, 1e6 * cpu / n
     finally:
         proc.terminate()
         try:

@@ -49,7 +49,9 @@ __all__ = ["EkfParameters", "OrientationEkf", "run_filter", "SampleStatus", "Res
 
 _DEG = math.pi / 180.0
 _G0 = 9.80665  # standard gravity: the datasheet's "g"
-_MIN_DT_S = 1e-6  # stamps closer than this are duplicates, not a 1 MHz sample rate
+_MIN_DT_S = 1e-6
+_I6 = np.eye(6)
+_D3 = np.arange(3)  # stamps closer than this are duplicates, not a 1 MHz sample rate
 
 
 # --- quaternion arithmetic, w,x,y,z (core order of imu_driver.rotations) -----------------
@@ -424,19 +426,19 @@ class OrientationEkf:
         self.q /= math.sqrt(float(self.q @ self.q))
         # Error dynamics δθ' = −[ω]× δθ − δb; exact rotation for the first block.
         rot_back = quat_to_matrix(quat_from_rotvec(-rotvec))
-        f = np.eye(6)
+        f = _I6.copy()
         f[:3, :3] = rot_back
-        f[:3, 3:] = -np.eye(3) * dt
+        f[_D3, _D3 + 3] = -dt
         rate = float(np.linalg.norm(omega))
         att_var = p.gyro_noise_density ** 2 * dt + (p.gyro_scale_error * rate * dt) ** 2
         if gyro_sat:
             # The true rate exceeds full scale by an unknown amount: assume up to half of it.
             att_var += (0.5 * p.gyro_range * dt) ** 2
         bias_var = p.gyro_bias_instability ** 2 * dt
-        q = np.zeros((6, 6))
-        q[0, 0] = q[1, 1] = q[2, 2] = att_var
-        q[3, 3] = q[4, 4] = q[5, 5] = bias_var
-        self.P = f @ self.P @ f.T + q
+        p_new = f @ self.P @ f.T
+        p_new[_D3, _D3] += att_var
+        p_new[_D3 + 3, _D3 + 3] += bias_var
+        self.P = p_new
 
     def _inflate_after_gap(self, dt: float):
         p = self.params
@@ -503,7 +505,7 @@ class OrientationEkf:
         if heading_axis is not None:
             u = heading_axis / math.sqrt(float(heading_axis @ heading_axis))
             k[:3] -= np.outer(u, u @ k[:3])
-        i_kh = np.eye(6) - k @ jac
+        i_kh = _I6 - k @ jac
         self.P = i_kh @ self.P @ i_kh.T + var * (k @ k.T)
         dx = k @ innovation
         self.q = quat_multiply(self.q, quat_from_rotvec(dx[:3]))

@@ -234,7 +234,7 @@ class CanBridgeNode(Node):
         try:
             self.pub.publish(m)
         except Exception as exc:  # noqa: BLE001 - context shutting down while the thread runs
-            if not self._stop.is_set():
+            if not self._stop.is_set() and self.context.ok():
                 self._warn_throttled("publish", f"publish failed: {exc}")
 
     def _warn_throttled(self, kind, text, period_s=5.0):

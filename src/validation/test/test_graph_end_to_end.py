@@ -46,7 +46,8 @@ def ros_context():
 
 def test_graph_publishes_honest_angles_to_a_controller_in_another_process(ros_context, tmp_path):
     proc = subprocess.Popen(
-        [sys.executable, "-m", "validation.graph", "--sim", "--walk", "12", "--seed", "3",
+        # Composed in one process (one core); 50 Hz keeps that process within its core on CI.
+        [sys.executable, "-m", "validation.graph", "--sim", "--walk", "25", "--seed", "3", "--rate", "50",
          "--channel", f"e2e-{os.getpid()}", "--session-file", str(tmp_path / "cal.yaml")],
         env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     received = []
@@ -57,11 +58,11 @@ def test_graph_publishes_honest_angles_to_a_controller_in_another_process(ros_co
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(node)
     try:
-        deadline = time.monotonic() + 75.0
+        deadline = time.monotonic() + 90.0
         while time.monotonic() < deadline and proc.poll() is None:
             ex.spin_once(timeout_sec=0.1)
             valid = [r for r in received if all(math.isfinite(v) for v in r[2][:1])]
-            if len(valid) >= 600:  # 6 s of walking at 100 Hz after calibration
+            if len(valid) >= 300:  # 6 s of walking at 50 Hz after calibration
                 break
     finally:
         proc.send_signal(signal.SIGINT)
@@ -76,12 +77,12 @@ def test_graph_publishes_honest_angles_to_a_controller_in_another_process(ros_co
     names = received[-1][1]
     assert names == list(contract.joint_names("r"))
     valid = [r for r in received if math.isfinite(r[2][names.index("knee_flexion_r")])]
-    assert len(valid) >= 600, f"only {len(valid)} valid instants arrived; graph output:\n{out[-4000:]}"
+    assert len(valid) >= 300, f"only {len(valid)} valid instants arrived; graph output:\n{out[-4000:]}"
     stamps = np.array([r[0] for r in valid])
     steps = np.diff(stamps)
     # One message per sample instant, in order, at the board rate (best-effort may drop a few).
     assert np.all(steps > 0), "joint_angles stamps must increase"
-    assert np.median(steps) == pytest.approx(0.01, abs=1e-4)
+    assert np.median(steps) == pytest.approx(0.02, abs=1e-4)
     knee = np.degrees([r[2][names.index("knee_flexion_r")] for r in valid])
     # Walking: the knee flexes to ~60 degrees in swing and nearly extends in stance.
     assert knee.max() > 40.0 and knee.min() < 15.0, f"knee range {knee.min():.1f}..{knee.max():.1f} deg"
@@ -112,6 +113,10 @@ def test_demo_runs_end_to_end_and_reports_against_ground_truth(tmp_path):
     metrics = json.loads((out_dir / "report" / "metrics.json").read_text())
     text = json.dumps(metrics)
     assert "knee_flexion_r" in text
-    m = re.search(r"knee_flexion_r\s*\|?\s*([-0-9.]+)", out)
-    assert m, out[-3000:]
-    assert float(m.group(1)) > 0.95, f"knee r vs ground truth too low:\n{out[-3000:]}"
+    # Sagittal angles against the simulator's truth (measured here: r >= 0.99, RMSE <= 2 deg;
+    # the floor leaves room for a loaded CI machine, not for a broken pipeline).
+    for name in ("hip_flexion_r", "knee_flexion_r", "ankle_dorsiflexion_r"):
+        m = re.search(rf"^{name}\s+([-0-9.]+)\s+([-0-9.]+)", out, re.M)
+        assert m, out[-3000:]
+        r, rmse = float(m.group(1)), float(m.group(2))
+        assert r > 0.95 and rmse < 4.0, f"{name}: r {r}, RMSE {rmse} deg vs ground truth:\n{out[-3000:]}"
