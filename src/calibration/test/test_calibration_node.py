@@ -4,10 +4,7 @@ import time
 
 import numpy as np
 import pytest
-import rclpy
 from geometry_msgs.msg import TransformStamped
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu
@@ -20,29 +17,13 @@ from imu_driver.contract import RIGHT_LEG_SEGMENTS
 from imu_driver.rotations import inclination_heading_error_deg
 from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, ParameterError, ns_to_stamp,
                                    quaternion_msg_to_rotation, stamp_to_ns)
+from imu_driver.testing import ros_graph
 
 BASE_NS = 1_765_000_000_000_000_000
 SEGS = RIGHT_LEG_SEGMENTS
 
 
-@pytest.fixture
-def ros():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    executor = SingleThreadedExecutor(context=ctx)
-    nodes = []
-
-    def add(node):
-        nodes.append(node)
-        executor.add_node(node)
-        return node
-
-    yield ctx, executor, add
-    for n in nodes:
-        executor.remove_node(n)
-        n.destroy_node()
-    executor.shutdown()
-    rclpy.shutdown(context=ctx)
+ros = pytest.fixture(ros_graph)
 
 
 def _spin_until(executor, cond, timeout_s):
@@ -126,8 +107,10 @@ def test_protocol_to_latched_calibration_then_reload(ros, tmp_path):
     # One reference instant for all, a real sample time inside the static window.
     (ref,) = stamps
     assert (ref - BASE_NS) % 20_000_000 == 0 and 0 < (ref - BASE_NS) * 1e-9 < 4.0
+    # The status topic is a separate message: wait for the one announcing the result.
+    assert _spin_until(executor, lambda: statuses and statuses[-1]["state"] == "calibrated", 5.0), statuses[-1:]
     phases_seen = {tuple(st["phases_done"]) for st in statuses}
-    assert ("static",) in phases_seen and statuses[-1]["state"] == "calibrated"
+    assert ("static",) in phases_seen
 
     # Restart: the new node publishes the saved session immediately, no protocol.
     executor.remove_node(node)

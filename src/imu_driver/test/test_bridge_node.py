@@ -8,10 +8,7 @@ import uuid
 
 import numpy as np
 import pytest
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu
@@ -21,29 +18,13 @@ from imu_driver.contract import RIGHT_LEG_SEGMENTS
 from imu_driver.ros_common import DIAGNOSTICS_QOS, IMU_QOS, ParameterError, stamp_to_ns
 from imu_driver.sensor_calibration import SensorCalibration, save_sensor_calibration
 from imu_driver.simulated_rig import SimulatedRig, synthetic_source
+from imu_driver.testing import ros_graph
 
 SEGS = RIGHT_LEG_SEGMENTS
 G = 9.80665
 
 
-@pytest.fixture
-def ros():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    executor = SingleThreadedExecutor(context=ctx)
-    nodes = []
-
-    def add(node):
-        nodes.append(node)
-        executor.add_node(node)
-        return node
-
-    yield ctx, executor, add
-    for n in nodes:
-        executor.remove_node(n)
-        n.destroy_node()
-    executor.shutdown()
-    rclpy.shutdown(context=ctx)
+ros = pytest.fixture(ros_graph)
 
 
 def _spin_for(executor, seconds, until=None):

@@ -5,9 +5,6 @@ import uuid
 
 import numpy as np
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu
@@ -17,28 +14,12 @@ from imu_driver.can_bridge_node import CanBridgeNode
 from imu_driver.contract import RIGHT_LEG_SEGMENTS
 from imu_driver.pyboard_sim_node import PyboardSimNode
 from imu_driver.ros_common import IMU_QOS, ParameterError, stamp_to_ns
+from imu_driver.testing import ros_graph
 
 SEGS = RIGHT_LEG_SEGMENTS
 
 
-@pytest.fixture
-def ros():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    executor = SingleThreadedExecutor(context=ctx)
-    nodes = []
-
-    def add(node):
-        nodes.append(node)
-        executor.add_node(node)
-        return node
-
-    yield ctx, executor, add
-    for n in nodes:
-        executor.remove_node(n)
-        n.destroy_node()
-    executor.shutdown()
-    rclpy.shutdown(context=ctx)
+ros = pytest.fixture(ros_graph)
 
 
 def test_simulated_subject_streams_and_ground_truth_lines_up(ros, tmp_path):
