@@ -1,5 +1,7 @@
 # Source me: the workspace's environment (venv, built packages, loopback-only DDS).
 # Works from bash; does nothing harmful when sourced twice.
+# The venv's and colcon's setup scripts read unset variables: relax nounset while sourcing.
+case $- in *u*) _marcha_nounset=1; set +u ;; *) _marcha_nounset= ;; esac
 _marcha_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export MARCHA_ROOT="$_marcha_root"
 # DDS stays on this machine unless the user chose otherwise.
@@ -17,3 +19,5 @@ if [ -f "$_marcha_root/install/setup.bash" ]; then
 fi
 export PATH="$_marcha_root/scripts:$PATH"
 unset _marcha_root
+if [ -n "$_marcha_nounset" ]; then set -u; fi
+unset _marcha_nounset
