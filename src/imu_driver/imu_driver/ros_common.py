@@ -2,9 +2,11 @@
 
 QoS per stream (the choice is part of the README contract):
 
-* ``imu/data_raw`` and ``imu/data``: RELIABLE, KEEP_LAST 200, VOLATILE. A lost IMU
+* ``imu/data_raw`` and ``imu/data``: RELIABLE, KEEP_LAST 1000, VOLATILE. A lost IMU
   sample is a hole in the orientation integration and in the recording, and on one
-  host reliability costs little; the deep queue absorbs a busy executor for 1 s at 200 Hz.
+  host reliability costs little; the deep queue rides out a busy executor for 10 s at
+  100 Hz (5 s at 200 Hz) before a sample is lost (a late sample still makes the joint
+  angles of its instant NaN for a controller, but the orientation stays right).
 * ``calibration``: RELIABLE, KEEP_LAST 1, TRANSIENT_LOCAL (latched): a node started
   late still receives the session's calibration.
 * ``joint_angles``: published RELIABLE, KEEP_LAST 10, VOLATILE, so the recorder gets
@@ -21,7 +23,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 
-IMU_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
+IMU_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 CALIBRATION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                              reliability=ReliabilityPolicy.RELIABLE,
