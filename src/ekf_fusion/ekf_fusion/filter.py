@@ -191,6 +191,7 @@ class RestDetector:
     ``update(dt, gyro, accel) -> bool`` (rad/s, m/s², sensor frame); the running means
     (``mean_gyro``, ``mean_accel``) are over the current rest window. A constant rotation
     has a small deviation too, so the measured rate must also stay below ``max_rate``.
+    The sums are plain floats (the filter calls this per sample; numpy costs ~1 µs a call).
     """
 
     def __init__(self, gyro_deviation: float, accel_deviation: float, min_duration_s: float,
@@ -204,37 +205,87 @@ class RestDetector:
     def reset(self):
         self.duration_s = 0.0
         self.count = 0
-        self._sum_gyro = np.zeros(3)
-        self._sum_accel = np.zeros(3)
+        self._sg = [0.0, 0.0, 0.0]
+        self._sa = [0.0, 0.0, 0.0]
+
+    @property
+    def _sum_gyro(self):
+        return np.array(self._sg)
+
+    @property
+    def _sum_accel(self):
+        return np.array(self._sa)
 
     @property
     def mean_gyro(self):
-        return self._sum_gyro / max(self.count, 1)
+        return np.array(self._sg) / max(self.count, 1)
 
     @property
     def mean_accel(self):
-        return self._sum_accel / max(self.count, 1)
+        return np.array(self._sa) / max(self.count, 1)
 
     def update(self, dt: float, gyro: np.ndarray, accel: np.ndarray) -> bool:
+        gx, gy, gz = np.asarray(gyro, dtype=float).tolist()
+        ax, ay, az = np.asarray(accel, dtype=float).tolist()
+        return self._update(dt, gx, gy, gz, ax, ay, az)
+
+    def _update(self, dt, gx, gy, gz, ax, ay, az) -> bool:
         # The raw rate, not the bias-corrected one: a wandering bias estimate must not be able
         # to declare a slow turn "rest" and then learn the turn as bias (positive feedback).
-        if float(gyro @ gyro) > self.max_rate * self.max_rate:
+        if gx * gx + gy * gy + gz * gz > self.max_rate * self.max_rate:
             self.reset()
             return False
-        if self.count:
-            if (np.max(np.abs(gyro - self.mean_gyro)) > self.gyro_deviation
-                    or np.max(np.abs(accel - self.mean_accel)) > self.accel_deviation):
+        sg, sa = self._sg, self._sa
+        n = self.count
+        if n:
+            gd, ad = self.gyro_deviation, self.accel_deviation
+            if (abs(gx - sg[0] / n) > gd or abs(gy - sg[1] / n) > gd or abs(gz - sg[2] / n) > gd
+                    or abs(ax - sa[0] / n) > ad or abs(ay - sa[1] / n) > ad or abs(az - sa[2] / n) > ad):
                 self.reset()
+                sg, sa = self._sg, self._sa
             else:
                 self.duration_s += dt
         self.count += 1
-        self._sum_gyro += gyro
-        self._sum_accel += accel
+        sg[0] += gx
+        sg[1] += gy
+        sg[2] += gz
+        sa[0] += ax
+        sa[1] += ay
+        sa[2] += az
         return self.duration_s >= self.min_duration_s
 
     @property
     def at_rest(self) -> bool:
         return self.duration_s >= self.min_duration_s
+
+
+def _qmul(pw, px, py, pz, qw, qx, qy, qz):
+    """Hamilton product on plain floats (same formula as :func:`quat_multiply`)."""
+    return (pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw)
+
+
+def _qrotvec(vx, vy, vz):
+    """:func:`quat_from_rotvec` on plain floats."""
+    angle = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if angle < 1e-12:
+        return 1.0, 0.5 * vx, 0.5 * vy, 0.5 * vz
+    s = math.sin(0.5 * angle) / angle
+    return math.cos(0.5 * angle), s * vx, s * vy, s * vz
+
+
+def _qnormalise(w, x, y, z):
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    return w / n, x / n, y / n, z / n
+
+
+def _qmatrix(w, x, y, z):
+    """:func:`quat_to_matrix` on plain floats: 9 floats, row major."""
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
 
 
 class InertialAccelFilter:
@@ -246,39 +297,87 @@ class InertialAccelFilter:
     with the raw accelerometer (white measurement noise) only gives −20 dB/decade.
     ``step`` returns the filtered specific force expressed in the *current* sensor frame
     (m/s², (3,)), the quantity the EKF's gravity measurement model expects.
+    The per-sample arithmetic is on plain floats (``_reset``/``_step``); ``reset``/``step``
+    are the array front ends.
     """
 
     def __init__(self, tau_s: float):
         self.tau_s = float(tau_s)
         self._coeff_rate = None
-        self.q_inertial_sensor = None
+        self._qi = None
+
+    @property
+    def q_inertial_sensor(self):
+        return None if self._qi is None else np.array(self._qi)
 
     def _coefficients(self, rate_hz: float):
         fc = math.sqrt(2.0) / (2.0 * math.pi * self.tau_s)
         wn = min(fc / (0.5 * rate_hz), 0.99)
         b, a = butter(2, wn)
-        self._b, self._a, self._zi = b, a, lfilter_zi(b, a)
+        self._b, self._a, self._zi = b.tolist(), a.tolist(), lfilter_zi(b, a).tolist()
         self._coeff_rate = rate_hz
 
     def reset(self, q_sensor: np.ndarray, accel: np.ndarray, rate_hz: float) -> None:
         """Restart at orientation ``q_sensor`` with the filter settled on ``accel``."""
+        self._reset(np.asarray(q_sensor, dtype=float).tolist(), *np.asarray(accel, dtype=float).tolist(),
+                    rate_hz)
+
+    def _reset(self, q, ax, ay, az, rate_hz):
         self._coefficients(rate_hz)
-        self.q_inertial_sensor = np.array(q_sensor, dtype=float)
-        a_inertial = quat_to_matrix(self.q_inertial_sensor) @ accel
-        self._z = np.outer(self._zi, a_inertial)  # (2, 3) transposed direct form II state
+        self._qi = tuple(q)
+        r = _qmatrix(*self._qi)
+        x0 = r[0] * ax + r[1] * ay + r[2] * az
+        x1 = r[3] * ax + r[4] * ay + r[5] * az
+        x2 = r[6] * ax + r[7] * ay + r[8] * az
+        z0, z1 = self._zi
+        # (2, 3) transposed direct form II state, one row per delay
+        self._z = [[z0 * x0, z0 * x1, z0 * x2], [z1 * x0, z1 * x1, z1 * x2]]
 
     def step(self, dt: float, omega: np.ndarray, accel: np.ndarray, rate_hz: float) -> np.ndarray:
+        wx, wy, wz = np.asarray(omega, dtype=float).tolist()
+        ax, ay, az = np.asarray(accel, dtype=float).tolist()
+        return np.array(self._step(dt, wx, wy, wz, ax, ay, az, rate_hz))
+
+    def _step(self, dt, wx, wy, wz, ax, ay, az, rate_hz):
         if abs(rate_hz - self._coeff_rate) > 0.05 * self._coeff_rate:
             self._coefficients(rate_hz)  # the stamps say the rate changed: redesign, keep state
-        self.q_inertial_sensor = quat_multiply(self.q_inertial_sensor, quat_from_rotvec(omega * dt))
-        self.q_inertial_sensor /= math.sqrt(float(self.q_inertial_sensor @ self.q_inertial_sensor))
-        r = quat_to_matrix(self.q_inertial_sensor)
-        x = r @ accel
-        b, a, z = self._b, self._a, self._z
-        y = b[0] * x + z[0]
-        z[0] = b[1] * x - a[1] * y + z[1]
-        z[1] = b[2] * x - a[2] * y
-        return r.T @ y
+        qi = _qnormalise(*_qmul(*self._qi, *_qrotvec(wx * dt, wy * dt, wz * dt)))
+        self._qi = qi
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = _qmatrix(*qi)
+        x0 = r0 * ax + r1 * ay + r2 * az
+        x1 = r3 * ax + r4 * ay + r5 * az
+        x2 = r6 * ax + r7 * ay + r8 * az
+        b0, b1, b2 = self._b
+        _, a1, a2 = self._a
+        za, zb = self._z
+        y0 = b0 * x0 + za[0]
+        y1 = b0 * x1 + za[1]
+        y2 = b0 * x2 + za[2]
+        self._z = [[b1 * x0 - a1 * y0 + zb[0], b1 * x1 - a1 * y1 + zb[1], b1 * x2 - a1 * y2 + zb[2]],
+                   [b2 * x0 - a2 * y0, b2 * x1 - a2 * y1, b2 * x2 - a2 * y2]]
+        return (r0 * y0 + r3 * y1 + r6 * y2,
+                r1 * y0 + r4 * y1 + r7 * y2,
+                r2 * y0 + r5 * y1 + r8 * y2)
+
+
+def _solve3_rows(s, rows):
+    """Rows ``x`` of ``x = S⁻¹ r`` for each 3-vector ``r`` in ``rows``; S (3×3 nested list) symmetric."""
+    (s00, s01, s02), (s10, s11, s12), (s20, s21, s22) = s
+    c00 = s11 * s22 - s12 * s21
+    c01 = s02 * s21 - s01 * s22
+    c02 = s01 * s12 - s02 * s11
+    c10 = s12 * s20 - s10 * s22
+    c11 = s00 * s22 - s02 * s20
+    c12 = s02 * s10 - s00 * s12
+    c20 = s10 * s21 - s11 * s20
+    c21 = s01 * s20 - s00 * s21
+    c22 = s00 * s11 - s01 * s10
+    det = s00 * c00 + s01 * c10 + s02 * c20
+    i00, i01, i02 = c00 / det, c01 / det, c02 / det
+    i10, i11, i12 = c10 / det, c11 / det, c12 / det
+    i20, i21, i22 = c20 / det, c21 / det, c22 / det
+    return [(i00 * r0 + i01 * r1 + i02 * r2, i10 * r0 + i11 * r1 + i12 * r2, i20 * r0 + i21 * r1 + i22 * r2)
+            for r0, r1, r2 in rows]
 
 
 class OrientationEkf:
@@ -288,20 +387,25 @@ class OrientationEkf:
     sensor in the EKF's world (gravity-aligned, heading arbitrary, zero at the start).
     Until the initial rest window has been seen the result is NaN (``initialised`` False):
     a made-up attitude would look valid and not be.
+
+    Cost: the per-sample vector arithmetic runs on plain Python floats (numpy spends ~1 µs
+    per call on 3- and 4-element arrays); only the 6×6 covariance products use numpy.
+    ``q`` and ``bias`` are views built on access (assigning them sets the state).
     """
 
     def __init__(self, params: EkfParameters | None = None):
         self.params = params if params is not None else EkfParameters()
+        p = self.params
         self.P = np.eye(6)
-        self._accel_lpf = InertialAccelFilter(self.params.accel_lowpass_tau_s) \
-            if self.params.accel_lowpass_tau_s > 0.0 else None
+        self._accel_lpf = InertialAccelFilter(p.accel_lowpass_tau_s) \
+            if p.accel_lowpass_tau_s > 0.0 else None
         self._lpf_fresh = True  # the low-pass must be (re)started from the next sample
-        self._rest = RestDetector(self.params.rest_gyro_deviation, self.params.rest_accel_deviation,
-                                  self.params.rest_min_duration_s, self.params.rest_max_rate)
-        self._init_rest = RestDetector(self.params.rest_gyro_deviation, self.params.rest_accel_deviation,
-                                       self.params.init_duration_s, self.params.rest_max_rate)
-        self.q = np.full(4, np.nan)
-        self.bias = np.zeros(3)
+        self._rest = RestDetector(p.rest_gyro_deviation, p.rest_accel_deviation,
+                                  p.rest_min_duration_s, p.rest_max_rate)
+        self._init_rest = RestDetector(p.rest_gyro_deviation, p.rest_accel_deviation,
+                                       p.init_duration_s, p.rest_max_rate)
+        self._q = (math.nan, math.nan, math.nan, math.nan)
+        self._b = (0.0, 0.0, 0.0)
         self.initialised = False
         self.initialised_at_rest = False
         self.last_t = None
@@ -312,6 +416,36 @@ class OrientationEkf:
         self.counts = {k: 0 for k in ("samples", "non_finite", "out_of_order", "gap",
                                       "gyro_saturated", "accel_saturated", "rest")}
         self.rate_hz = None
+        # Per-sample constants (the parameters are fixed for the filter's life).
+        self._gyro_sat_level = p.saturation_fraction * p.gyro_range if p.gyro_range > 0 else math.inf
+        self._accel_sat_level = p.saturation_fraction * p.accel_range if p.accel_range > 0 else math.inf
+        self._gyro_nd2 = p.gyro_noise_density ** 2
+        self._accel_nd2 = p.accel_noise_density ** 2
+        self._bias_rw2 = p.gyro_bias_instability ** 2
+        self._body_var = p.body_accel_std_mps2 ** 2
+        # Preallocated transition / (I − K H) matrices: only their variable blocks are rewritten.
+        self._f = np.eye(6)
+        self._ikh_accel = np.eye(6)
+        self._ikh_rest = np.eye(6)
+
+    # -- state views --------------------------------------------------------------------
+    @property
+    def q(self) -> np.ndarray:
+        """Orientation (4,) w,x,y,z (a new array; assign to set)."""
+        return np.array(self._q)
+
+    @q.setter
+    def q(self, value):
+        self._q = tuple(np.asarray(value, dtype=float).tolist())
+
+    @property
+    def bias(self) -> np.ndarray:
+        """Gyro bias estimate (3,) rad/s (a new array; assign to set)."""
+        return np.array(self._b)
+
+    @bias.setter
+    def bias(self, value):
+        self._b = tuple(np.asarray(value, dtype=float).tolist())
 
     # -- public views -------------------------------------------------------------------
     @property
@@ -327,63 +461,73 @@ class OrientationEkf:
     # -- the filter ---------------------------------------------------------------------
     def update(self, t_s: float, gyro, accel) -> np.ndarray:
         """Process one sample stamped ``t_s`` (s); returns the orientation (4,) w,x,y,z (a copy)."""
+        gx, gy, gz = np.asarray(gyro, dtype=float).tolist()
+        ax, ay, az = np.asarray(accel, dtype=float).tolist()
+        self.update_values(float(t_s), gx, gy, gz, ax, ay, az)
+        return np.array(self._q)
+
+    def update_values(self, t_s: float, gx: float, gy: float, gz: float,
+                      ax: float, ay: float, az: float) -> tuple:
+        """:meth:`update` on plain floats; returns the orientation as a w,x,y,z tuple."""
         p = self.params
-        self.counts["samples"] += 1
-        gyro = np.asarray(gyro, dtype=float)
-        accel = np.asarray(accel, dtype=float)
-        t_s = float(t_s)
-        if not (math.isfinite(t_s) and np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
+        counts = self.counts
+        counts["samples"] += 1
+        isfinite = math.isfinite
+        if not (isfinite(t_s) and isfinite(gx) and isfinite(gy) and isfinite(gz)
+                and isfinite(ax) and isfinite(ay) and isfinite(az)):
             return self._reject(SampleStatus.NON_FINITE, "non_finite")
-        if self.last_t is not None and t_s <= self.last_t + _MIN_DT_S:
+        last_t = self.last_t
+        if last_t is not None and t_s <= last_t + _MIN_DT_S:
             # Older, repeated or (within 1 µs) duplicated stamp.
             return self._reject(SampleStatus.OUT_OF_ORDER, "out_of_order")
 
-        gyro_sat = p.gyro_range > 0 and np.max(np.abs(gyro)) >= p.saturation_fraction * p.gyro_range
-        accel_sat = p.accel_range > 0 and np.max(np.abs(accel)) >= p.saturation_fraction * p.accel_range
-        dt = 0.0 if self.last_t is None else t_s - self.last_t
+        gyro_sat = max(abs(gx), abs(gy), abs(gz)) >= self._gyro_sat_level
+        accel_sat = max(abs(ax), abs(ay), abs(az)) >= self._accel_sat_level
+        dt = 0.0 if last_t is None else t_s - last_t
         gap = dt > p.max_dt_s
         self.last_t = t_s
         self._track_rate(dt)
 
         if not self.initialised:
-            self._initialise(t_s, dt if not gap else 0.0, gyro, accel, gyro_sat or accel_sat)
-            return self.q.copy()
+            self._initialise(t_s, dt if not gap else 0.0, np.array([gx, gy, gz]), np.array([ax, ay, az]),
+                             gyro_sat or accel_sat)
+            return self._q
 
         status = SampleStatus.OK
         if gap:
-            self.counts["gap"] += 1
+            counts["gap"] += 1
             status = SampleStatus.GAP
             self._inflate_after_gap(dt)
         else:
-            self._predict(dt, gyro, gyro_sat)
+            self._predict_values(dt, gx, gy, gz, gyro_sat)
         if gyro_sat:
-            self.counts["gyro_saturated"] += 1
+            counts["gyro_saturated"] += 1
             status = SampleStatus.GYRO_SATURATED
         self.at_rest = (not gap and not gyro_sat and not accel_sat
-                        and self._rest.update(dt, gyro, accel))
+                        and self._rest._update(dt, gx, gy, gz, ax, ay, az))
         if gap or gyro_sat or accel_sat:
             self._rest.reset()
         if gap:
             self._lpf_fresh = True
         if accel_sat:
             self._lpf_fresh = True  # the filtered vector would hold a clipped reading
-            self.counts["accel_saturated"] += 1
+            counts["accel_saturated"] += 1
             status = SampleStatus.ACCEL_SATURATED
             self.accel_trust = 0.0
         else:
-            self._correct_accel(0.0 if gap else dt, gyro, accel)
+            self._correct_accel_values(0.0 if gap else dt, gx, gy, gz, ax, ay, az)
         if self.at_rest:
-            self.counts["rest"] += 1
+            counts["rest"] += 1
             if p.rest_bias_update:
-                self._correct_rest(gyro)
+                self._correct_rest_values(gx, gy, gz)
         self._condition_covariance()
         self.status = status
-        return self.q.copy()
+        return self._q
 
-    def _reject(self, status: str, counter: str) -> np.ndarray:
+    def _reject(self, status: str, counter: str):
         self.counts[counter] += 1
         self.status = status
-        return self.q.copy()
+        return self._q
 
     def _initialise(self, t_s, dt, gyro, accel, saturated):
         """Wait for ``init_duration_s`` of rest; start from its mean accel (tilt) and mean gyro (bias)."""
@@ -419,25 +563,33 @@ class OrientationEkf:
         self.initialised_at_rest = bool(still)
 
     def _predict(self, dt: float, gyro: np.ndarray, gyro_sat: bool):
+        gx, gy, gz = np.asarray(gyro, dtype=float).tolist()
+        self._predict_values(dt, gx, gy, gz, gyro_sat)
+
+    def _predict_values(self, dt, gx, gy, gz, gyro_sat):
         p = self.params
-        omega = gyro - self.bias
-        rotvec = omega * dt
-        self.q = quat_multiply(self.q, quat_from_rotvec(rotvec))
-        self.q /= math.sqrt(float(self.q @ self.q))
+        bx, by, bz = self._b
+        wx, wy, wz = gx - bx, gy - by, gz - bz
+        rx, ry, rz = wx * dt, wy * dt, wz * dt
+        self._q = _qnormalise(*_qmul(*self._q, *_qrotvec(rx, ry, rz)))
         # Error dynamics δθ' = −[ω]× δθ − δb; exact rotation for the first block.
-        rot_back = quat_to_matrix(quat_from_rotvec(-rotvec))
-        f = _I6.copy()
-        f[:3, :3] = rot_back
-        f[_D3, _D3 + 3] = -dt
-        rate = float(np.linalg.norm(omega))
-        att_var = p.gyro_noise_density ** 2 * dt + (p.gyro_scale_error * rate * dt) ** 2
+        r = _qmatrix(*_qrotvec(-rx, -ry, -rz))
+        f = self._f
+        f[:3, :3] = (r[0:3], r[3:6], r[6:9])
+        f[0, 3] = f[1, 4] = f[2, 5] = -dt
+        rate = math.sqrt(wx * wx + wy * wy + wz * wz)
+        att_var = self._gyro_nd2 * dt + (p.gyro_scale_error * rate * dt) ** 2
         if gyro_sat:
             # The true rate exceeds full scale by an unknown amount: assume up to half of it.
             att_var += (0.5 * p.gyro_range * dt) ** 2
-        bias_var = p.gyro_bias_instability ** 2 * dt
+        bias_var = self._bias_rw2 * dt
         p_new = f @ self.P @ f.T
-        p_new[_D3, _D3] += att_var
-        p_new[_D3 + 3, _D3 + 3] += bias_var
+        p_new[0, 0] += att_var
+        p_new[1, 1] += att_var
+        p_new[2, 2] += att_var
+        p_new[3, 3] += bias_var
+        p_new[4, 4] += bias_var
+        p_new[5, 5] += bias_var
         self.P = p_new
 
     def _inflate_after_gap(self, dt: float):
@@ -448,70 +600,109 @@ class OrientationEkf:
 
     def accel_variance(self, gyro: np.ndarray, accel: np.ndarray, rate_hz: float) -> float:
         """Measurement variance (m/s²)² of one accelerometer axis for this sample."""
+        gx, gy, gz = np.asarray(gyro, dtype=float).tolist()
+        ax, ay, az = np.asarray(accel, dtype=float).tolist()
+        return self._accel_variance_values(gx, gy, gz, ax, ay, az, rate_hz)
+
+    def _accel_variance_values(self, gx, gy, gz, ax, ay, az, rate_hz):
         p = self.params
-        omega = gyro - self.bias
-        noise_var = p.accel_noise_density ** 2 * 0.5 * rate_hz  # white noise over Nyquist
-        norm_dev = p.norm_gain * (float(np.linalg.norm(accel)) - p.gravity_mps2)
-        centripetal = p.lever_arm_m * float(omega @ omega)
-        # At rest there is no linear acceleration: only the sensor noise remains.
-        motion_var = 0.0 if self.at_rest else p.body_accel_std_mps2 ** 2 + norm_dev ** 2 + centripetal ** 2
+        bx, by, bz = self._b
+        wx, wy, wz = gx - bx, gy - by, gz - bz
+        noise_var = self._accel_nd2 * 0.5 * rate_hz  # white noise over Nyquist
+        if self.at_rest:
+            # At rest there is no linear acceleration: only the sensor noise remains.
+            motion_var = 0.0
+        else:
+            norm_dev = p.norm_gain * (math.sqrt(ax * ax + ay * ay + az * az) - p.gravity_mps2)
+            centripetal = p.lever_arm_m * (wx * wx + wy * wy + wz * wz)
+            motion_var = self._body_var + norm_dev ** 2 + centripetal ** 2
         self.accel_trust = noise_var / (noise_var + motion_var)
         return noise_var + motion_var
 
-    def _correct_accel(self, dt: float, gyro: np.ndarray, accel: np.ndarray):
-        p = self.params
-        rate = self._estimate_rate()
-        g = p.gravity_mps2
-        if self._accel_lpf is not None:
+    def _correct_accel_values(self, dt, gx, gy, gz, ax, ay, az):
+        rate = self.rate_hz if self.rate_hz is not None else 100.0
+        g = self.params.gravity_mps2
+        lpf = self._accel_lpf
+        if lpf is not None:
             if self._lpf_fresh or dt <= 0.0:
-                self._accel_lpf.reset(self.q, accel, rate)
+                lpf._reset(self._q, ax, ay, az, rate)
                 self._lpf_fresh = False
             else:
-                accel = self._accel_lpf.step(dt, gyro - self.bias, accel, rate)
+                bx, by, bz = self._b
+                ax, ay, az = lpf._step(dt, gx - bx, gy - by, gz - bz, ax, ay, az, rate)
         # The trust follows the vector actually used: with the low-pass, a filtered norm still
         # away from g means sustained linear acceleration (a momentary jolt is already damped).
-        var = self.accel_variance(gyro, accel, rate)
-        h = gravity_direction_in_sensor(self.q)
-        jac = np.zeros((3, 6))
-        jac[:, :3] = _skew(h)
-        self._kalman_update(accel / g - h, jac, var / (g * g), heading_axis=h)
+        var = self._accel_variance_values(gx, gy, gz, ax, ay, az, rate)
+        w, x, y, z = self._q
+        hx, hy, hz = 2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z
+        var = var / (g * g)
+        # Jacobian H = [[h]×, 0]: P Hᵀ and S = H P Hᵀ + var·I written out.
+        pr = self.P.tolist()
+        p_ht = [(r[2] * hy - r[1] * hz, r[0] * hz - r[2] * hx, r[1] * hx - r[0] * hy) for r in pr]
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = p_ht[0], p_ht[1], p_ht[2]
+        s = [[hy * c0 - hz * b0 + var, hy * c1 - hz * b1, hy * c2 - hz * b2],
+             [hz * a0 - hx * c0, hz * a1 - hx * c1 + var, hz * a2 - hx * c2],
+             [hx * b0 - hy * a0, hx * b1 - hy * a1, hx * b2 - hy * a2 + var]]
+        k = _solve3_rows(s, p_ht)
+        k = self._project_heading(k, hx, hy, hz)
+        # I − K H: only the first three columns differ from the identity.
+        ikh = self._ikh_accel
+        ikh[:, :3] = [(float(i == 0) - (kr[1] * hz - kr[2] * hy),
+                       float(i == 1) - (kr[2] * hx - kr[0] * hz),
+                       float(i == 2) - (kr[0] * hy - kr[1] * hx)) for i, kr in enumerate(k)]
+        self._joseph(ikh, k, var, ax / g - hx, ay / g - hy, az / g - hz)
 
-    def _correct_rest(self, gyro: np.ndarray):
-        p = self.params
-        rate = self._estimate_rate()
-        jac = np.zeros((3, 6))
-        jac[:, 3:] = np.eye(3)
+    def _correct_rest_values(self, gx, gy, gz):
+        rate = self.rate_hz if self.rate_hz is not None else 100.0
         # At rest ω_true = 0, so the gyro reads bias + white noise (per-sample variance).
-        var = p.gyro_noise_density ** 2 * 0.5 * rate + (0.01 * _DEG) ** 2
+        var = self._gyro_nd2 * 0.5 * rate + (0.01 * _DEG) ** 2
+        # Jacobian H = [0, I]: P Hᵀ is the last three columns of P, S its lower block + var·I.
+        pr = self.P.tolist()
+        p_ht = [r[3:] for r in pr]
+        s = [list(p_ht[3]), list(p_ht[4]), list(p_ht[5])]
+        s[0][0] += var
+        s[1][1] += var
+        s[2][2] += var
+        k = _solve3_rows(s, p_ht)
         # Heading stays the gyro's business here too: through the attitude-bias correlation the
         # per-sample gyro noise would otherwise random-walk the unobservable heading.
-        self._kalman_update(gyro - self.bias, jac, var, heading_axis=gravity_direction_in_sensor(self.q))
+        w, x, y, z = self._q
+        k = self._project_heading(k, 2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z)
+        ikh = self._ikh_rest
+        ikh[:, 3:] = [(float(i == 3) - kr[0], float(i == 4) - kr[1], float(i == 5) - kr[2])
+                      for i, kr in enumerate(k)]
+        bx, by, bz = self._b
+        self._joseph(ikh, k, var, gx - bx, gy - by, gz - bz)
 
-    def _kalman_update(self, innovation: np.ndarray, jac: np.ndarray, var: float, heading_axis=None):
-        """Error-state update with the Joseph form (valid for any gain: P stays SPD).
+    @staticmethod
+    def _project_heading(k, hx, hy, hz):
+        """Project the attitude rows of the gain (6 rows of 3) off the heading axis ``h``.
 
-        With ``heading_axis`` (world up in the sensor frame) the attitude part of the gain
-        is projected off that axis: neither gravity nor the rest pseudo-measurement carries
-        heading information, and through the large, unobservable heading variance and its
-        correlations their noise would otherwise random-walk the heading (measured: ~1° in
-        60 s at rest without the projection, < 0.1° with it).
+        Neither gravity nor the rest pseudo-measurement carries heading information, and
+        through the large, unobservable heading variance and its correlations their noise
+        would otherwise random-walk the heading (measured: ~1° in 60 s at rest without the
+        projection, < 0.1° with it).
         """
-        p_ht = self.P @ jac.T
-        s = jac @ p_ht
-        s[0, 0] += var
-        s[1, 1] += var
-        s[2, 2] += var
-        k = np.linalg.solve(s, p_ht.T).T  # S is symmetric
-        if heading_axis is not None:
-            u = heading_axis / math.sqrt(float(heading_axis @ heading_axis))
-            k[:3] -= np.outer(u, u @ k[:3])
-        i_kh = _I6 - k @ jac
-        self.P = i_kh @ self.P @ i_kh.T + var * (k @ k.T)
-        dx = k @ innovation
-        self.q = quat_multiply(self.q, quat_from_rotvec(dx[:3]))
-        self.q /= math.sqrt(float(self.q @ self.q))
+        n = math.sqrt(hx * hx + hy * hy + hz * hz)
+        ux, uy, uz = hx / n, hy / n, hz / n
+        (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = k[0], k[1], k[2]
+        c0 = ux * k00 + uy * k10 + uz * k20
+        c1 = ux * k01 + uy * k11 + uz * k21
+        c2 = ux * k02 + uy * k12 + uz * k22
+        return [(k00 - ux * c0, k01 - ux * c1, k02 - ux * c2),
+                (k10 - uy * c0, k11 - uy * c1, k12 - uy * c2),
+                (k20 - uz * c0, k21 - uz * c1, k22 - uz * c2), k[3], k[4], k[5]]
+
+    def _joseph(self, ikh, k, var, e0, e1, e2):
+        """Joseph-form covariance update (valid for any gain: P stays SPD) and state reset."""
+        k_arr = np.array(k)
+        self.P = ikh @ self.P @ ikh.T + var * (k_arr @ k_arr.T)
+        dx = [kr[0] * e0 + kr[1] * e1 + kr[2] * e2 for kr in k]
+        self._q = _qnormalise(*_qmul(*self._q, *_qrotvec(dx[0], dx[1], dx[2])))
         # A calibrated gyro's bias is small; an estimate beyond that is the filter fooling itself.
-        self.bias = np.clip(self.bias + dx[3:], -self.params.bias_clip, self.params.bias_clip)
+        c = self.params.bias_clip
+        bx, by, bz = self._b
+        self._b = (min(max(bx + dx[3], -c), c), min(max(by + dx[4], -c), c), min(max(bz + dx[5], -c), c))
 
     def _track_rate(self, dt: float):
         """Sample rate (Hz) from the stamps, smoothed: per-sample noise variances depend on it."""
@@ -529,16 +720,20 @@ class OrientationEkf:
         """Keep P symmetric positive definite and the unobservable heading variance bounded."""
         p_mat = self.P
         p_mat = 0.5 * (p_mat + p_mat.T)
-        up = gravity_direction_in_sensor(self.q)  # world vertical in the sensor frame
-        var_heading = float(up @ p_mat[:3, :3] @ up)
+        w, x, y, z = self._q
+        ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = p_mat[:3, :3].tolist()
+        var_heading = ((ux * m00 + uy * m10 + uz * m20) * ux + (ux * m01 + uy * m11 + uz * m21) * uy
+                       + (ux * m02 + uy * m12 + uz * m22) * uz)
         if var_heading > self.params.heading_variance_cap:
             # Congruence T P Tᵀ shrinks only the vertical direction and keeps P PSD.
+            up = np.array([ux, uy, uz])
             s = math.sqrt(self.params.heading_variance_cap / var_heading)
             t = np.eye(6)
             t[:3, :3] -= (1.0 - s) * np.outer(up, up)
             p_mat = t @ p_mat @ t.T
-        d = np.diagonal(p_mat)
-        if np.any(d < 1e-15):
+        d = p_mat.diagonal()
+        if d.min() < 1e-15:
             p_mat = p_mat + np.diag(np.where(d < 1e-15, 1e-15, 0.0))
         self.P = p_mat
 
