@@ -25,10 +25,11 @@ from sensor_msgs.msg import Imu
 from ekf_fusion.filter import EkfParameters, OrientationEkf, SampleStatus
 from ekf_fusion.segment_frame import OrientationHistory, SegmentFrame
 from imu_driver import contract
-from imu_driver.rotations import wxyz_to_xyzw
 from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, DiagnosticsPublisher, ParameterError,
                                    declare, quaternion_msg_to_rotation, refuse_read_only_changes,
                                    stamp_to_ns)
+
+_OK = SampleStatus.OK
 
 # ROS parameter name -> (EkfParameters field, description with units, min, max).
 _FILTER_PARAMETERS = {
@@ -101,6 +102,9 @@ class EkfNode(Node):
         self._last_rx_ns = None
         self._last_stamp_s = None
         self._reported = dict(self.ekf.counts)
+        self._out = None             # reused imu/data message (see _publish)
+        self._out_frame = None
+        self._cov_cache = {}
 
         self.pub = self.create_publisher(Imu, contract.TOPIC_IMU, IMU_QOS)
         self.create_subscription(Imu, contract.TOPIC_IMU_RAW, self._on_imu, IMU_QOS)
@@ -152,47 +156,72 @@ class EkfNode(Node):
             self.get_logger().info(msg)
 
     def _on_imu(self, msg: Imu) -> None:
+        # The per-sample path: plain floats end to end (numpy costs ~1 µs per call on 3- and
+        # 4-element arrays), one reused output message, covariances rebuilt only on change.
         self._last_rx_ns = self.get_clock().now().nanoseconds
-        t_s = stamp_to_ns(msg.header.stamp) * 1e-9
+        stamp = msg.header.stamp
+        t_s = (stamp.sec * 1_000_000_000 + stamp.nanosec) * 1e-9  # stamp_to_ns(stamp) * 1e-9
         av, la = msg.angular_velocity, msg.linear_acceleration
-        gyro = np.array([av.x, av.y, av.z])
-        accel = np.array([la.x, la.y, la.z])
-        q = self.ekf.update(t_s, gyro, accel)
-        status = self.ekf.status
-        if status in (SampleStatus.NON_FINITE, SampleStatus.OUT_OF_ORDER):
-            self.get_logger().warn(f"rejected {status} sample at {t_s:.3f} s", throttle_duration_sec=5.0)
-            return
-        if status == SampleStatus.GAP:
-            self.get_logger().warn(f"gap in the IMU stream before {t_s:.3f} s (not integrated)",
-                                   throttle_duration_sec=5.0)
+        gyro = (av.x, av.y, av.z)
+        accel = (la.x, la.y, la.z)
+        ekf = self.ekf
+        q = ekf.update_values(t_s, *gyro, *accel)
+        status = ekf.status
+        if status is not _OK:
+            if status in (SampleStatus.NON_FINITE, SampleStatus.OUT_OF_ORDER):
+                self.get_logger().warn(f"rejected {status} sample at {t_s:.3f} s", throttle_duration_sec=5.0)
+                return
+            if status == SampleStatus.GAP:
+                self.get_logger().warn(f"gap in the IMU stream before {t_s:.3f} s (not integrated)",
+                                       throttle_duration_sec=5.0)
         self._count_rate(t_s)
-        if not self.ekf.initialised:
+        if not ekf.initialised:
             return
         self.history.add(t_s, q)
-        if self.frame is None:
+        frame = self.frame
+        if frame is None:
             return
-        if not self.frame.resolved:
-            self.frame.resolve(self.history)
+        if not frame.resolved:
+            frame.resolve(self.history)
             self._log_resolution()
         self._publish(msg, q, gyro, accel)
 
     def _publish(self, raw: Imu, q_ekfworld_sensor, gyro, accel) -> None:
-        out = Imu()
+        frame = self.frame
+        out = self._out
+        if out is None or self._out_frame is not frame:
+            out = self._out = Imu()  # reused: publish() serialises it at once
+            out.header.frame_id = self.segment
+            self._out_frame = frame
+            self._cov_cache = {}
         out.header.stamp = raw.header.stamp
-        out.header.frame_id = self.segment
+        w, x, y, z = q_ekfworld_sensor
         o = out.orientation
-        o.x, o.y, o.z, o.w = (float(v) for v in wxyz_to_xyzw(self.frame.world_from_segment_wxyz(q_ekfworld_sensor)))
-        cov = self.frame.covariance_in_world(self.ekf.attitude_covariance_world())
-        out.orientation_covariance = [float(v) for v in cov.ravel()]
-        rate = self.frame.vector_in_segment(gyro - self.ekf.bias)
-        acc = self.frame.vector_in_segment(accel)
-        out.angular_velocity.x, out.angular_velocity.y, out.angular_velocity.z = (float(v) for v in rate)
-        out.linear_acceleration.x, out.linear_acceleration.y, out.linear_acceleration.z = (float(v) for v in acc)
-        r = self.frame.segment_from_sensor_matrix
-        out.angular_velocity_covariance = _rotated_covariance(raw.angular_velocity_covariance, r)
-        out.linear_acceleration_covariance = _rotated_covariance(raw.linear_acceleration_covariance, r)
+        o.w, o.x, o.y, o.z = frame.world_from_segment_values(w, x, y, z)
+        # Rz(−h) R(q) P_θθ R(q)ᵀ Rz(−h)ᵀ: attitude_covariance_world() rotated into world.
+        m = frame.ekfworld_to_world_matrix(w, x, y, z)
+        out.orientation_covariance = (m @ self.ekf.P[:3, :3] @ m.T).ravel()
+        bx, by, bz = self.ekf._b
+        v = out.angular_velocity
+        v.x, v.y, v.z = frame.vector_in_segment_values(gyro[0] - bx, gyro[1] - by, gyro[2] - bz)
+        v = out.linear_acceleration
+        v.x, v.y, v.z = frame.vector_in_segment_values(*accel)
+        r = frame.segment_from_sensor_matrix
+        out.angular_velocity_covariance = self._rotated_covariance_cached(raw.angular_velocity_covariance, r)
+        out.linear_acceleration_covariance = self._rotated_covariance_cached(raw.linear_acceleration_covariance, r)
         self.pub.publish(out)
         self.published += 1
+
+    def _rotated_covariance_cached(self, cov, r: np.ndarray) -> np.ndarray:
+        """:func:`_rotated_covariance` as a float64 array, memoised on the raw bytes (they rarely change)."""
+        key = np.asarray(cov, dtype=float).tobytes()
+        cache = self._cov_cache
+        hit = cache.get(key)
+        if hit is None:
+            if len(cache) > 64:
+                cache.clear()
+            hit = cache[key] = np.array(_rotated_covariance(cov, r), dtype=np.float64)
+        return hit
 
     def _count_rate(self, t_s: float) -> None:
         if self._window_first is None:

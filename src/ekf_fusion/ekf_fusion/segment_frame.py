@@ -17,12 +17,13 @@ Plain numpy/scipy; rotations are scipy ``Rotation`` or (4,) w,x,y,z arrays as in
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from ekf_fusion.filter import quat_multiply
+from ekf_fusion.filter import _qmul, quat_multiply
 from imu_driver.rotations import heading_of, rotation_from_wxyz, rotation_to_wxyz
 
 __all__ = ["OrientationHistory", "SegmentFrame", "ReferenceLookup"]
@@ -92,6 +93,7 @@ class SegmentFrame:
         self.segment_from_sensor = segment_from_sensor
         self.sensor_from_segment = segment_from_sensor.inv()
         self.segment_from_sensor_matrix = segment_from_sensor.as_matrix()  # 3×3, sensor → segment
+        self._segment_from_sensor_rows = tuple(map(tuple, self.segment_from_sensor_matrix.tolist()))
         self.reference_time = float(reference_time)
         self.heading_offset = None  # rad
         self.lookup = ReferenceLookup.EMPTY
@@ -126,6 +128,9 @@ class SegmentFrame:
         self._correction_wxyz = rotation_to_wxyz(self._correction)
         self._sensor_from_segment_wxyz = rotation_to_wxyz(self.sensor_from_segment)
         self._correction_matrix = self._correction.as_matrix()
+        self._correction_tuple = tuple(self._correction_wxyz.tolist())
+        self._sensor_from_segment_tuple = tuple(self._sensor_from_segment_wxyz.tolist())
+        self._correction_rows = tuple(map(tuple, self._correction_matrix.tolist()))
 
     def world_from_segment(self, ekfworld_from_sensor) -> Rotation:
         """``Rz(−h) · q_ekfworld_sensor · q_segment_sensor⁻¹`` (Rotation, one or N)."""
@@ -143,6 +148,34 @@ class SegmentFrame:
                           self._sensor_from_segment_wxyz)
         q /= np.sqrt(q @ q)
         return -q if q[0] < 0.0 else q
+
+    def world_from_segment_values(self, w: float, x: float, y: float, z: float) -> tuple:
+        """:meth:`world_from_segment_wxyz` on plain floats (the node's per-sample path): (w, x, y, z), w ≥ 0."""
+        if not self.resolved:
+            raise RuntimeError("SegmentFrame.resolve() has not found the reference estimate yet")
+        qw, qx, qy, qz = _qmul(*_qmul(*self._correction_tuple, w, x, y, z), *self._sensor_from_segment_tuple)
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if qw < 0.0:
+            n = -n
+        return qw / n, qx / n, qy / n, qz / n
+
+    def ekfworld_to_world_matrix(self, w: float, x: float, y: float, z: float) -> np.ndarray:
+        """``Rz(−h) · R(q_ekfworld_sensor)`` (3×3): maps sensor-frame attitude errors to ``world`` axes."""
+        (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = self._correction_rows
+        r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+        r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+        r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+        return np.array([[c00 * r00 + c01 * r10 + c02 * r20, c00 * r01 + c01 * r11 + c02 * r21,
+                          c00 * r02 + c01 * r12 + c02 * r22],
+                         [c10 * r00 + c11 * r10 + c12 * r20, c10 * r01 + c11 * r11 + c12 * r21,
+                          c10 * r02 + c11 * r12 + c12 * r22],
+                         [c20 * r00 + c21 * r10 + c22 * r20, c20 * r01 + c21 * r11 + c22 * r21,
+                          c20 * r02 + c21 * r12 + c22 * r22]])
+
+    def vector_in_segment_values(self, vx: float, vy: float, vz: float) -> tuple:
+        """:meth:`vector_in_segment` on plain floats."""
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = self._segment_from_sensor_rows
+        return (m00 * vx + m01 * vy + m02 * vz, m10 * vx + m11 * vy + m12 * vz, m20 * vx + m21 * vy + m22 * vz)
 
     def covariance_in_world(self, attitude_cov_ekfworld: np.ndarray) -> np.ndarray:
         """Rotate a 3×3 attitude covariance about EKF-world axes to ``world`` axes (rad²)."""

@@ -13,7 +13,25 @@ and destroy it at the end::
 """
 from __future__ import annotations
 
+import os
 import time
+
+# colcon test runs the packages' suites in parallel: each needs a DDS domain of its own,
+# or one package's latched topics reach another's tests.
+_PACKAGE_SLOT = {"imu_driver": 0, "calibration": 1, "ekf_fusion": 2, "joint_angles": 3, "validation": 4}
+
+
+def isolate_dds_domain(package: str) -> int:
+    """Give ``package``'s tests their own ROS_DOMAIN_ID (derived from the one set, if any).
+
+    Called from each package's ``test/conftest.py`` before any rclpy context exists.
+    Domains stay in 1..230 (Fast DDS's port range). Returns the domain.
+    """
+    base = int(os.environ.get("ROS_DOMAIN_ID") or "0")
+    domain = 1 + (base * len(_PACKAGE_SLOT) + _PACKAGE_SLOT[package]) % 230
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return domain
 
 
 def ros_graph():

@@ -1,0 +1,141 @@
+#!/usr/bin/env python3
+"""Whole-graph latency and drops: simulated boards → bridges → calibration → EKFs → joint angles.
+
+    python benchmarks/graph_latency.py [--imus 4,7] [--rates 100,200] [--modes composed,separate]
+                                       [--walk 15]
+
+For each configuration the graph runs on the simulated rig (``validation graph``), through the
+calibration protocol and ``--walk`` s of walking, while this process subscribes
+``joint_angles`` like a controller in its own process (reliable, so what the graph produced is
+counted, not what a best-effort controller happened to take). Bridges run with
+``compensate_filter_delay:=false``, so ``header.stamp`` is the nominal instant the boards
+sampled on SYNC; latency = arrival here − stamp. That is the sample-to-controller latency:
+it contains the simulated boards' own send lateness (a Python thread) on top of the
+bridge → EKF → joint-angle → DDS path a real rig would see, so it bounds the
+frame-entering-the-bridge latency from above.
+
+``composed``: every node in one process. ``separate``: the rig (boards + bridges) in one
+process and calibration + EKFs + joint angles in another (the virtual CAN bus only
+connects inside one process, so the bridges cannot leave the rig's process here).
+Dropped = instants missing (no message, or a NaN angle) between the first and the last
+fully valid instant. CPU is the graph processes' user+system time per wall second.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+
+def _child_cpu_s(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
+def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+
+    from imu_driver import contract
+    from imu_driver.ros_common import JOINT_ANGLES_QOS
+
+    segs = contract.RIGHT_LEG_SEGMENTS if n_imus == 4 else contract.SEGMENTS
+    base = [sys.executable, "-m", "validation.graph", "--segments", ",".join(segs), "--rate", str(rate),
+            "--channel", channel]
+    sim = ["--sim", "--walk", str(walk_s), "--seed", "1"]
+    no_comp = ["--ros-args", "-p", "compensate_filter_delay:=false", "--log-level", "warn"]
+    if mode == "composed":
+        cmds = [base + ["--stages", "rig,calibration,ekf,joint_angles"] + sim + no_comp]
+    else:
+        cmds = [base + ["--stages", "calibration,ekf,joint_angles", "--ros-args", "--log-level", "warn"],
+                base + ["--stages", "rig", "--wait-subscribers", "2"] + sim + no_comp]
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("latency_probe", context=ctx)
+    rx = []  # (arrival wall s, stamp s, all finite)
+    node.create_subscription(
+        JointState, contract.TOPIC_JOINT_ANGLES,
+        lambda m: rx.append((time.time(), m.header.stamp.sec + m.header.stamp.nanosec * 1e-9,
+                             all(math.isfinite(v) for v in m.position))), JOINT_ANGLES_QOS)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
+             for c in cmds]
+    protocol_s = 21.0 + (8.0 if n_imus == 7 else 0.0)  # static, abductions, trunk bow, still
+    deadline = time.monotonic() + protocol_s + walk_s + 45.0
+    t_cpu0 = None
+    cpu0 = 0.0
+    try:
+        while time.monotonic() < deadline and all(p.poll() is None for p in procs):
+            ex.spin_once(timeout_sec=0.02)
+            if t_cpu0 is None and any(v for _, _, v in rx):
+                t_cpu0 = time.monotonic()
+                cpu0 = sum(_child_cpu_s(p.pid) for p in procs)
+        t_cpu1 = time.monotonic()
+        cpu1 = sum(_child_cpu_s(p.pid) for p in procs)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        ex.shutdown()
+        node.destroy_node()
+        ctx.try_shutdown()
+    valid = [(a, s) for a, s, ok in rx if ok]
+    if len(valid) < 10:
+        return {"valid": len(valid)}
+    arrivals = np.array([a for a, _ in valid])
+    stamps = np.array([s for _, s in valid])
+    lat_ms = (arrivals - stamps) * 1e3
+    period = 1.0 / rate
+    span = stamps.max() - stamps.min()
+    expected = int(round(span / period)) + 1
+    cpu = (cpu1 - cpu0) / (t_cpu1 - t_cpu0) if t_cpu0 is not None and t_cpu1 > t_cpu0 else math.nan
+    return {"valid": len(valid), "expected": expected, "dropped": 1.0 - len(set(np.round(stamps / period))) / expected,
+            "p50": float(np.percentile(lat_ms, 50)), "p99": float(np.percentile(lat_ms, 99)),
+            "max": float(lat_ms.max()), "cpu": cpu}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--imus", default="4,7")
+    ap.add_argument("--rates", default="100,200")
+    ap.add_argument("--modes", default="composed,separate")
+    ap.add_argument("--walk", type=float, default=15.0)
+    args = ap.parse_args()
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    rows = []
+    for n in [int(x) for x in args.imus.split(",")]:
+        for rate in [float(x) for x in args.rates.split(",")]:
+            for mode in args.modes.split(","):
+                r = run_config(n, rate, mode, args.walk, f"lat-{os.getpid()}-{n}-{int(rate)}-{mode}")
+                rows.append((n, rate, mode, r))
+                print(f"{n} IMUs {rate:g} Hz {mode}: {r}", file=sys.stderr, flush=True)
+    print(f"\n{'IMUs':>4s} {'rate Hz':>7s} {'mode':>9s} {'p50 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} "
+          f"{'dropped':>8s} {'CPU cores':>9s} {'valid':>6s}")
+    for n, rate, mode, r in rows:
+        if "p50" not in r:
+            print(f"{n:4d} {rate:7g} {mode:>9s}   no valid angles arrived ({r['valid']})")
+            continue
+        print(f"{n:4d} {rate:7g} {mode:>9s} {r['p50']:7.1f} {r['p99']:7.1f} {r['max']:7.1f} "
+              f"{100 * r['dropped']:7.2f}% {r['cpu']:9.2f} {r['valid']:6d}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
