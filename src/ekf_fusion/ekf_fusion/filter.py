@@ -1,4 +1,4 @@
-"""Orientation EKF for one 6-DOF IMU (gyroscope + accelerometer), plain numpy.
+"""Orientation EKF for one 6-DOF IMU (gyroscope + accelerometer), plain Python floats and numpy.
 
 The thesis's 4-state quaternion EKF (section 4.1.6) with its slips fixed and extended
 where the data demands it:
@@ -49,9 +49,11 @@ __all__ = ["EkfParameters", "OrientationEkf", "run_filter", "SampleStatus", "Res
 
 _DEG = math.pi / 180.0
 _G0 = 9.80665  # standard gravity: the datasheet's "g"
-_MIN_DT_S = 1e-6
+_MIN_DT_S = 1e-6  # stamps closer than this are duplicates, not a 1 MHz sample rate
 _I6 = np.eye(6)
-_D3 = np.arange(3)  # stamps closer than this are duplicates, not a 1 MHz sample rate
+_D3 = np.arange(3)
+_I3_ROWS = np.eye(3)
+_ZERO6x3 = np.zeros((6, 3))
 
 
 # --- quaternion arithmetic, w,x,y,z (core order of imu_driver.rotations) -----------------
@@ -361,7 +363,7 @@ class InertialAccelFilter:
 
 
 def _solve3_rows(s, rows):
-    """Rows ``x`` of ``x = S⁻¹ r`` for each 3-vector ``r`` in ``rows``; S (3×3 nested list) symmetric."""
+    """Rows ``x`` of ``x = S⁻¹ r`` for each 3-vector ``r`` in ``rows`` (S: 3×3 nested list, by cofactors)."""
     (s00, s01, s02), (s10, s11, s12), (s20, s21, s22) = s
     c00 = s11 * s22 - s12 * s21
     c01 = s02 * s21 - s01 * s22
@@ -647,9 +649,10 @@ class OrientationEkf:
         k = self._project_heading(k, hx, hy, hz)
         # I − K H: only the first three columns differ from the identity.
         ikh = self._ikh_accel
-        ikh[:, :3] = [(float(i == 0) - (kr[1] * hz - kr[2] * hy),
-                       float(i == 1) - (kr[2] * hx - kr[0] * hz),
-                       float(i == 2) - (kr[0] * hy - kr[1] * hx)) for i, kr in enumerate(k)]
+        kh = [(kr[1] * hz - kr[2] * hy, kr[2] * hx - kr[0] * hz, kr[0] * hy - kr[1] * hx) for kr in k]
+        ikh[:, :3] = _ZERO6x3
+        ikh[:3, :3] = _I3_ROWS
+        ikh[:, :3] -= kh
         self._joseph(ikh, k, var, ax / g - hx, ay / g - hy, az / g - hz)
 
     def _correct_rest_values(self, gx, gy, gz):
@@ -669,8 +672,9 @@ class OrientationEkf:
         w, x, y, z = self._q
         k = self._project_heading(k, 2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z)
         ikh = self._ikh_rest
-        ikh[:, 3:] = [(float(i == 3) - kr[0], float(i == 4) - kr[1], float(i == 5) - kr[2])
-                      for i, kr in enumerate(k)]
+        ikh[:, 3:] = _ZERO6x3
+        ikh[3:, 3:] = _I3_ROWS
+        ikh[:, 3:] -= k
         bx, by, bz = self._b
         self._joseph(ikh, k, var, gx - bx, gy - by, gz - bz)
 
