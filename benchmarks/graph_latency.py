@@ -82,6 +82,9 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str)
             if t_cpu0 is None and any(v for _, _, v in rx):
                 t_cpu0 = time.monotonic()
                 cpu0 = sum(_child_cpu_s(p.pid) for p in procs)
+            # The simulated session is over once angles stop (CPU is measured while walking).
+            if t_cpu0 is not None and time.time() - rx[-1][0] > 1.5:
+                break
         t_cpu1 = time.monotonic()
         cpu1 = sum(_child_cpu_s(p.pid) for p in procs)
     finally:
