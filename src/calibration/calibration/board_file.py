@@ -9,8 +9,6 @@ ignores: ``firmware_version``, ``accel_scale``, ``misalignment_used``, per-face
 from __future__ import annotations
 
 import datetime as _dt
-import os
-import tempfile
 
 import numpy as np
 import yaml
@@ -18,6 +16,7 @@ import yaml
 from imu_driver.sensor_calibration import (CalibrationFileError, SensorCalibration, load_sensor_calibration)
 
 from .sensor_model import SensorFit
+from .yaml_file import write_yaml_atomically
 
 __all__ = ["write_board_file", "read_board_file", "CalibrationFileError"]
 
@@ -53,18 +52,8 @@ def write_board_file(path: str, fit: SensorFit, board_id: int, accel_range_g: in
     data["residuals"] = _plain(fit.residuals)
     data["faces"] = {p.face: {"accel_mean_mps2": _plain(p.accel_mean), "gyro_mean_radps": _plain(p.gyro_mean),
                               "samples": int(p.n)} for p in positions}
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".board-", suffix=".yaml", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write("# marcha sensor calibration (schema: imu_driver docs/protocol.md), six-position\n")
-            yaml.safe_dump(data, fh, sort_keys=False)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_yaml_atomically(path, data,
+                          "# marcha sensor calibration (schema: imu_driver docs/protocol.md), six-position\n")
     return cal
 
 

@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
-import os
-import tempfile
 
 import numpy as np
 import yaml
@@ -32,6 +30,7 @@ from imu_driver.contract import SEGMENTS
 from imu_driver.rotations import rotation_from_wxyz, rotation_to_wxyz
 
 from .anatomical import AnatomicalCalibration
+from .yaml_file import write_yaml_atomically
 
 FORMAT = "marcha_anatomical_calibration"
 VERSION = 1
@@ -77,17 +76,7 @@ def to_dict(cal: AnatomicalCalibration, reference_stamp_ns: int | None = None) -
 def save(path: str, cal: AnatomicalCalibration, reference_stamp_ns: int | None = None) -> None:
     """Write atomically (temp file + rename) so a crash never leaves half a file."""
     data = to_dict(cal, reference_stamp_ns)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".calibration-", suffix=".yaml", dir=directory)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            yaml.safe_dump(data, fh, sort_keys=False)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_yaml_atomically(path, data)
 
 
 def _number(path, key, value):
