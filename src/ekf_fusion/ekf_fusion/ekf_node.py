@@ -21,14 +21,17 @@ import time
 import numpy as np
 from geometry_msgs.msg import TransformStamped
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Imu
 
 from ekf_fusion.filter import FILTER_PARAMETERS, EkfParameters, OrientationEkf, SampleStatus, ensure_compiled
 from ekf_fusion.segment_frame import OrientationHistory, ReferenceLookup, SegmentFrame, covariances_in_segment
 from imu_driver import contract
+from imu_driver.imu_cdr import (ANGULAR_VELOCITY, ANGULAR_VELOCITY_COVARIANCE, LINEAR_ACCELERATION,
+                                LINEAR_ACCELERATION_COVARIANCE, decode_imu, imu_fields)
 from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, DiagnosticsPublisher, ParameterError,
                                    declare, quaternion_msg_to_rotation, refuse_read_only_changes,
-                                   stamp_to_ns)
+                                   stamp_to_ns, WarningThrottle)
 
 _STATUS_NAMES = SampleStatus.NAMES
 _NON_FINITE = SampleStatus.CODES[SampleStatus.NON_FINITE]
@@ -87,10 +90,10 @@ class EkfNode(Node):
         self._out = None             # reused imu/data message (see _publish)
         self._out_frame = None
         self._cov_cache = {}
-        self._next_warn = {}         # kind -> monotonic s of the next allowed WARN
+        self._warn = WarningThrottle(self.get_logger())  # per status kind, 5 s
 
         self.pub = self.create_publisher(Imu, contract.TOPIC_IMU, IMU_QOS)
-        self.create_subscription(Imu, contract.TOPIC_IMU_RAW, self._on_imu, IMU_QOS)
+        self.create_subscription(Imu, contract.TOPIC_IMU_RAW, self._on_imu, IMU_QOS, raw=True)
         self.create_subscription(TransformStamped, contract.TOPIC_CALIBRATION, self._on_calibration,
                                  CALIBRATION_QOS)
         self.diagnostics = DiagnosticsPublisher(self, contract.imu_frame(self.segment), diagnostics_period_s)
@@ -141,24 +144,28 @@ class EkfNode(Node):
         else:
             self.get_logger().info(msg)
 
-    def _on_imu(self, msg: Imu) -> None:
-        # The per-sample path: plain floats end to end, one kernel call (ekf_fusion.filter), one
-        # reused output message, covariances rebuilt only on change.
+    def _on_imu(self, data: bytes) -> None:
+        # The per-sample path: the raw subscription's CDR bytes read by imu_cdr (rclpy's
+        # deserialisation costs ten times more), plain floats end to end, one kernel call
+        # (ekf_fusion.filter), one reused output message, covariances rebuilt only on change.
         # Wall-clock reception time for the silence check: monotonic_ns costs ~0.1 µs, the
         # node clock's now() ~6 µs per message.
         self._last_rx_ns = time.monotonic_ns()
-        stamp = msg.header.stamp
-        t_s = (stamp.sec * 1_000_000_000 + stamp.nanosec) * 1e-9  # stamp_to_ns(stamp) * 1e-9
-        av, la = msg.angular_velocity, msg.linear_acceleration
-        accel = (la.x, la.y, la.z)
+        fields = decode_imu(data)
+        if fields is None:  # an encoding imu_cdr does not read: rclpy's deserialiser
+            fields = imu_fields(deserialize_message(data, Imu))
+        sec, nanosec, _, v = fields
+        t_s = (sec * 1_000_000_000 + nanosec) * 1e-9  # stamp_to_ns(stamp) * 1e-9
+        gx, gy, gz = v[ANGULAR_VELOCITY]
+        accel = v[LINEAR_ACCELERATION]
         ekf = self.ekf
-        code, qw, qx, qy, qz, bx, by, bz = ekf.update_values(t_s, av.x, av.y, av.z, *accel)
+        code, qw, qx, qy, qz, bx, by, bz = ekf.update_values(t_s, gx, gy, gz, *accel)
         if code:  # not OK
             if code == _NON_FINITE or code == _OUT_OF_ORDER:
-                self._warn_throttled(code, f"rejected {_STATUS_NAMES[code]} sample at {t_s:.3f} s")
+                self._warn.warning(code, f"rejected {_STATUS_NAMES[code]} sample at {t_s:.3f} s")
                 return
             if code == _GAP:
-                self._warn_throttled(code, f"gap in the IMU stream before {t_s:.3f} s (not integrated)")
+                self._warn.warning(code, f"gap in the IMU stream before {t_s:.3f} s (not integrated)")
         self._count_rate(t_s)
         if not ekf.initialised:
             return
@@ -170,10 +177,11 @@ class EkfNode(Node):
         if not frame.resolved:
             frame.resolve(self.history)
             self._log_resolution()
-        self._publish(msg, q, (av.x - bx, av.y - by, av.z - bz), accel)
+        self._publish(sec, nanosec, v, q, (gx - bx, gy - by, gz - bz), accel)
 
-    def _publish(self, raw: Imu, q_ekfworld_sensor, rate_sensor, accel) -> None:
-        """``rate_sensor``: bias-corrected angular rate (rad/s, sensor frame)."""
+    def _publish(self, sec: int, nanosec: int, raw_values, q_ekfworld_sensor, rate_sensor, accel) -> None:
+        """``raw_values``: the input's 37 floats (:mod:`imu_driver.imu_cdr`); ``rate_sensor``:
+        bias-corrected angular rate (rad/s, sensor frame)."""
         frame = self.frame
         out = self._out
         if out is None or self._out_frame is not frame:
@@ -181,7 +189,8 @@ class EkfNode(Node):
             out.header.frame_id = self.segment
             self._out_frame = frame
             self._cov_cache = {}
-        out.header.stamp = raw.header.stamp
+        stamp = out.header.stamp
+        stamp.sec, stamp.nanosec = sec, nanosec   # the input's sample time
         w, x, y, z = q_ekfworld_sensor
         o = out.orientation
         o.w, o.x, o.y, o.z = frame.world_from_segment_values(w, x, y, z)
@@ -192,29 +201,22 @@ class EkfNode(Node):
         v = out.linear_acceleration
         v.x, v.y, v.z = frame.vector_in_segment_values(*accel)
         r = frame.segment_from_sensor_matrix
-        out.angular_velocity_covariance = self._rotated_covariance_cached(raw.angular_velocity_covariance, r)
-        out.linear_acceleration_covariance = self._rotated_covariance_cached(raw.linear_acceleration_covariance, r)
+        out.angular_velocity_covariance = self._rotated_covariance_cached(
+            raw_values[ANGULAR_VELOCITY_COVARIANCE], r)
+        out.linear_acceleration_covariance = self._rotated_covariance_cached(
+            raw_values[LINEAR_ACCELERATION_COVARIANCE], r)
         self.pub.publish(out)
         self.published += 1
 
-    def _warn_throttled(self, key, text: str, period_s: float = 5.0) -> None:
-        """WARN at most once per ``period_s`` per kind. Checked here first: rclpy's own throttle
-        inspects the caller's frame on every call (~1 ms), too much for a stream of bad samples."""
-        now = time.monotonic()
-        if now >= self._next_warn.get(key, 0.0):
-            self._next_warn[key] = now + period_s
-            self.get_logger().warn(text)
-
     def _rotated_covariance_cached(self, cov, r: np.ndarray) -> np.ndarray:
-        """:func:`segment_frame.covariances_in_segment` of one covariance, memoised on the raw bytes
-        (they rarely change)."""
-        key = cov.tobytes() if isinstance(cov, np.ndarray) else np.asarray(cov, dtype=float).tobytes()
+        """:func:`segment_frame.covariances_in_segment` of one covariance (9 floats), memoised
+        on its values (they rarely change)."""
         cache = self._cov_cache
-        hit = cache.get(key)
+        hit = cache.get(cov)
         if hit is None:
             if len(cache) > 64:
                 cache.clear()
-            hit = cache[key] = covariances_in_segment(cov, r)
+            hit = cache[cov] = covariances_in_segment(np.asarray(cov, dtype=float), r)
         return hit
 
     def _count_rate(self, t_s: float) -> None:

@@ -5,8 +5,9 @@ Run one per segment, in namespace ``/<segment>``::
     ros2 run imu_driver can_bridge --ros-args -r __ns:=/thigh_r -p board_id:=2 \
         -p interface:=socketcan -p channel:=can0
 
-A receive thread (never the executor) reads the bus with an acceptance filter for
-this board's ids plus SYNC, so several bridges share one bus; it assembles samples
+A receive thread (never the executor; one per bus for the bridges composed in one
+process, :class:`imu_driver.canbus.BusReader`) reads the bus with an acceptance
+filter for this board's ids plus SYNC, so several bridges share one bus; it assembles samples
 (:class:`imu_driver.bridge_core.BoardStream`), stamps them from the sample counter
 (drift-corrected, not the receive time) and publishes. A bus that fails is closed,
 reported and reopened with exponential back-off.
@@ -25,8 +26,8 @@ from sensor_msgs.msg import Imu
 from imu_driver import canbus, contract
 from imu_driver.bridge_core import COUNTER_NAMES, BoardStream, release_shared_clock, shared_clock
 from imu_driver.firmware import marcha_codec as codec
-from imu_driver.ros_common import (IMU_QOS, DiagnosticsPublisher, ParameterError, declare,
-                                   ns_to_stamp, refuse_read_only_changes, run_node)
+from imu_driver.ros_common import (IMU_QOS, DiagnosticsPublisher, ParameterError, WarningThrottle,
+                                   declare, ns_to_stamp, refuse_read_only_changes, run_node)
 from imu_driver.sensor_calibration import CalibrationFileError, load_sensor_calibration
 
 # Counters whose increase within one diagnostics period makes the status WARN.
@@ -92,6 +93,10 @@ class CanBridgeNode(Node):
                               "SYNC counter -> ROS time mapping, so every board's sample of one SYNC gets the "
                               "same stamp (each bridge's receive thread reads a frame at a different instant).",
                               read_only=True)
+        share_reader = declare(self, "share_bus_reader", True,
+                               "Bridges composed in one process on the same interface and channel read the bus "
+                               "with one receive thread, each taking its board's frames and SYNC (one wake-up "
+                               "per frame instead of one per bridge).", read_only=True)
         self.sample_timeout_s = declare(self, "sample_timeout_s", 0.25,
                                         "ERROR when no sample arrived for this long (board silent, SYNC master "
                                         "down, sensor failed), s.", min_value=0.02, max_value=10.0)
@@ -102,13 +107,13 @@ class CanBridgeNode(Node):
                                             read_only=True, min_value=0.01, max_value=1.0)
         self.diagnostics_period_s = declare(self, "diagnostics_period_s", 1.0, "Diagnostics period, s.",
                                             read_only=True, min_value=0.1, max_value=10.0)
-        self.reopen_min_s = declare(self, "reopen_backoff_min_s", 0.2, "First bus reopen delay, s.",
+        self.reopen_min_s = declare(self, "reopen_backoff_min_s", 0.2, "First bus reopen delay, s (a shared bus reader keeps the first bridge's).",
                                     read_only=True, min_value=0.01, max_value=10.0)
-        self.reopen_max_s = declare(self, "reopen_backoff_max_s", 5.0, "Longest bus reopen delay, s.",
+        self.reopen_max_s = declare(self, "reopen_backoff_max_s", 5.0, "Longest bus reopen delay, s (a shared bus reader keeps the first bridge's).",
                                     read_only=True, min_value=0.1, max_value=60.0)
         refuse_read_only_changes(self, ("board_id", "segment", "interface", "channel", "bitrate",
                                         "sensor_calibration_file", "timestamp_source", "compensate_filter_delay", "diagnostics_period_s",
-                                        "share_sync_clock", "fault_check_period_s",
+                                        "share_sync_clock", "share_bus_reader", "fault_check_period_s",
                                         "reopen_backoff_min_s", "reopen_backoff_max_s"))
 
         calibration = None
@@ -142,16 +147,21 @@ class CanBridgeNode(Node):
         self._last_samples = 0
         self._last_sample_change = time.monotonic()
         self._reported_faults = frozenset()
-        self._warn_times: dict = {}
+        self._warn = WarningThrottle(self.get_logger())  # per kind of problem, 5 s
 
         self.pub = self.create_publisher(Imu, contract.TOPIC_IMU_RAW, IMU_QOS)
+        self._out = Imu()
+        self._out.header.frame_id = self.frame_id
+        self._out.orientation_covariance[0] = -1.0  # sensor_msgs/Imu: no orientation estimate
         self.diagnostics = DiagnosticsPublisher(self, hardware_id=f"marcha board {self.board_id}",
                                                 period_s=self.diagnostics_period_s)
         self.diagnostics.add_task(f"{self.segment} imu", self._diagnose)
         self.create_timer(self.fault_check_period_s, self._watch_faults)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._receive_loop, name=f"can_bridge_{self.segment}", daemon=True)
-        self._thread.start()
+        # The receive thread (never the executor): one per bus for the bridges of this process.
+        self._reader = canbus.attach_reader(self.interface, self.channel, self.bitrate, self.reopen_min_s,
+                                            self.reopen_max_s, self._filters(), self._on_frame,
+                                            self._on_bus_state, self._on_reader_error, shared=share_reader)
         self.get_logger().info(
             f"board {self.board_id} -> {self.get_namespace().rstrip('/')}/{contract.TOPIC_IMU_RAW} "
             f"(frame {self.frame_id}) on {self.interface}:{self.channel} @ {self.bitrate} bit/s; expected "
@@ -164,44 +174,16 @@ class CanBridgeNode(Node):
         return [{"can_id": self.board_id, "can_mask": 0x00F, "extended": False},
                 {"can_id": codec.ID_SYNC, "can_mask": 0x7FF, "extended": False}]
 
-    def _receive_loop(self):
-        backoff = self.reopen_min_s
-        bus = None
-        while not self._stop.is_set():
-            if bus is None:
-                try:
-                    bus = canbus.open_bus(self.interface, self.channel, self.bitrate, self._filters())
-                    with self._lock:
-                        if self._bus_state != "opening":
-                            self.bus_reopens += 1
-                        self._bus_state, self._bus_error = "up", ""
-                    self.get_logger().info(f"bus {self.interface}:{self.channel} open")
-                    backoff = self.reopen_min_s
-                except (can.CanError, OSError, ValueError) as exc:
-                    self._bus_down(f"cannot open: {exc}")
-                    self._stop.wait(backoff)
-                    backoff = min(backoff * 2, self.reopen_max_s)
-                    continue
-            try:
-                msg = bus.recv(timeout=0.1)
-            except (can.CanError, OSError, ValueError) as exc:
-                self._bus_down(f"receive failed: {exc}")
-                try:
-                    bus.shutdown()
-                except Exception:  # noqa: BLE001 - the bus is gone either way
-                    pass
-                bus = None
-                self._stop.wait(backoff)
-                backoff = min(backoff * 2, self.reopen_max_s)
-                continue
-            if msg is None:
-                continue
-            try:
-                self._on_frame(msg)
-            except Exception as exc:  # noqa: BLE001 - a bug must not kill the receive thread
-                self._warn_throttled("internal", f"frame handling failed: {type(exc).__name__}: {exc}")
-        if bus is not None:
-            bus.shutdown()
+    def _on_bus_state(self, state, reason):
+        """The bus reader's thread: the bus opened (``up``) or failed (``down``)."""
+        if state == "up":
+            with self._lock:
+                if self._bus_state != "opening":
+                    self.bus_reopens += 1
+                self._bus_state, self._bus_error = "up", ""
+            self.get_logger().info(f"bus {self.interface}:{self.channel} open")
+        else:
+            self._bus_down(reason)
 
     def _bus_down(self, reason):
         with self._lock:
@@ -210,6 +192,9 @@ class CanBridgeNode(Node):
             self._bus_state, self._bus_error = "down", reason
         if first:
             self.get_logger().error(f"bus {self.interface}:{self.channel} down ({reason}); reopening with back-off")
+
+    def _on_reader_error(self, exc):
+        self._warn.warning("internal", f"frame handling failed: {type(exc).__name__}: {exc}")
 
     def _rx_time(self, msg):
         now = time.time()
@@ -231,7 +216,7 @@ class CanBridgeNode(Node):
             # not a bad frame of this board.
             with self._lock:
                 self.error_frames += 1
-            self._warn_throttled("error_frame", f"CAN error frame on {self.interface}:{self.channel}: {msg}")
+            self._warn.warning("error_frame", f"CAN error frame on {self.interface}:{self.channel}: {msg}")
             return
         if msg.is_remote_frame or msg.is_extended_id:
             with self._lock:
@@ -241,32 +226,28 @@ class CanBridgeNode(Node):
             sample = self.stream.handle(msg.arbitration_id, msg.data, self._rx_time(msg))
             events, self.stream.events = self.stream.events, []
         for kind, text in events:
-            self._warn_throttled(kind, text)
+            self._warn.warning(kind, text)
         if sample is None:
             return
-        m = Imu()
+        # One message per bridge, refilled per sample: publish() serialises it at once, and
+        # a new Imu costs more than the rest of this path (only this thread touches it).
+        m = self._out
         ns_to_stamp(int(round(sample.stamp_s * 1e9)), m.header.stamp)
-        m.header.frame_id = self.frame_id
-        m.orientation_covariance[0] = -1.0
         a, g = sample.accel, sample.gyro
-        m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z = float(a[0]), float(a[1]), float(a[2])
-        m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z = float(g[0]), float(g[1]), float(g[2])
+        v = m.linear_acceleration
+        v.x, v.y, v.z = float(a[0]), float(a[1]), float(a[2])
+        v = m.angular_velocity
+        v.x, v.y, v.z = float(g[0]), float(g[1]), float(g[2])
         va, vg = sample.accel_var, sample.gyro_var
-        m.linear_acceleration_covariance[0], m.linear_acceleration_covariance[4], m.linear_acceleration_covariance[8] = (
-            float(va[0]), float(va[1]), float(va[2]))
-        m.angular_velocity_covariance[0], m.angular_velocity_covariance[4], m.angular_velocity_covariance[8] = (
-            float(vg[0]), float(vg[1]), float(vg[2]))
+        c = m.linear_acceleration_covariance
+        c[0], c[4], c[8] = float(va[0]), float(va[1]), float(va[2])
+        c = m.angular_velocity_covariance
+        c[0], c[4], c[8] = float(vg[0]), float(vg[1]), float(vg[2])
         try:
             self.pub.publish(m)
         except Exception as exc:  # noqa: BLE001 - context shutting down while the thread runs
             if not self._stop.is_set() and self.context.ok():
-                self._warn_throttled("publish", f"publish failed: {exc}")
-
-    def _warn_throttled(self, kind, text, period_s=5.0):
-        now = time.monotonic()
-        if now - self._warn_times.get(kind, -1e9) >= period_s:
-            self._warn_times[kind] = now
-            self.get_logger().warning(text)
+                self._warn.warning("publish", f"publish failed: {exc}")
 
     # --- diagnostics ------------------------------------------------------------------------
     def _faults_now(self, now_m, counters, bus_state):
@@ -383,8 +364,9 @@ class CanBridgeNode(Node):
 
     def destroy_node(self):
         self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(2.0)
+        if self._reader is not None:
+            canbus.release_reader(self._reader, self._on_frame)
+            self._reader = None
         if self._sync_clock is not None:
             release_shared_clock(self._clock_key, self._sync_clock)
             self._sync_clock = None

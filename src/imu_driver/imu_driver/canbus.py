@@ -79,3 +79,160 @@ def frame_sender(bus):
     def send(can_id, payload):
         bus.send(can.Message(arbitration_id=can_id, data=payload, is_extended_id=False))
     return send
+
+
+def filters_match(filters, can_id: int, is_extended: bool) -> bool:
+    """python-can acceptance-filter semantics: no filters accept everything."""
+    if not filters:
+        return True
+    for f in filters:
+        if "extended" in f and f["extended"] != is_extended:
+            continue
+        if (can_id & f["can_mask"]) == (f["can_id"] & f["can_mask"]):
+            return True
+    return False
+
+
+class BusReader:
+    """One receive thread for one bus, handing each frame to the listeners whose
+    acceptance filters match it; a bus that fails is reported, closed and reopened
+    with exponential back-off.
+
+    Bridges composed in one process share one reader per (interface, channel)
+    (:func:`shared_reader`): one thread wake-up per frame instead of one per bridge
+    (python-can's virtual bus filters in ``recv``, after it woke the thread; a
+    SocketCAN socket per bridge costs one syscall per bridge and frame). Listener
+    callbacks run on the reader's thread: ``on_frame(msg)`` and ``on_state(state,
+    reason)`` with state ``"up"`` or ``"down"``; an exception in one listener is
+    passed to ``on_error(exc)`` and does not stop the others.
+    """
+
+    def __init__(self, interface: str, channel: str, bitrate: int, backoff_min_s: float,
+                 backoff_max_s: float, name: str = ""):
+        self.interface, self.channel, self.bitrate = interface, channel, bitrate
+        self.backoff_min_s, self.backoff_max_s = backoff_min_s, backoff_max_s
+        self._listeners = []            # (filters, on_frame, on_state, on_error); copied on change
+        self._lock = threading.Lock()
+        self._bus = None
+        self._state = "opening"
+        self._filters_changed = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name or f"can_reader_{channel}", daemon=True)
+        self._started = False
+
+    def _union_filters(self):
+        filters = []
+        for flt, *_ in self._listeners:
+            if not flt:
+                return None      # one listener takes everything
+            filters.extend(flt)
+        return filters
+
+    def attach(self, filters, on_frame, on_state, on_error) -> None:
+        with self._lock:
+            self._listeners = self._listeners + [(filters, on_frame, on_state, on_error)]
+            self._filters_changed = True
+            up = self._state == "up"
+            if not self._started:
+                self._started = True
+                self._thread.start()
+        if up:
+            on_state("up", "")
+
+    def detach_listener(self, on_frame) -> int:
+        """Remove a listener; returns how many remain."""
+        with self._lock:
+            self._listeners = [ls for ls in self._listeners if ls[1] != on_frame]  # bound methods: ==, not is
+            self._filters_changed = True
+            return len(self._listeners)
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop the thread and close the bus."""
+        self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+
+    def _notify_state(self, state: str, reason: str) -> None:
+        with self._lock:
+            self._state = state
+            listeners = self._listeners
+        for _, _, on_state, on_error in listeners:
+            try:
+                on_state(state, reason)
+            except Exception as exc:  # noqa: BLE001 - one listener's bug must not stop the bus
+                on_error(exc)
+
+    def _run(self) -> None:
+        backoff = self.backoff_min_s
+        bus = None
+        while not self._stop.is_set():
+            if bus is None:
+                try:
+                    with self._lock:
+                        filters = self._union_filters()
+                        self._filters_changed = False
+                    bus = open_bus(self.interface, self.channel, self.bitrate, filters)
+                    backoff = self.backoff_min_s
+                    self._notify_state("up", "")
+                except (can.CanError, OSError, ValueError) as exc:
+                    self._notify_state("down", f"cannot open: {exc}")
+                    self._stop.wait(backoff)
+                    backoff = min(backoff * 2, self.backoff_max_s)
+                    continue
+            if self._filters_changed:
+                with self._lock:
+                    filters = self._union_filters()
+                    self._filters_changed = False
+                bus.set_filters(filters)
+            try:
+                msg = bus.recv(timeout=0.1)
+            except (can.CanError, OSError, ValueError) as exc:
+                self._notify_state("down", f"receive failed: {exc}")
+                try:
+                    bus.shutdown()
+                except Exception:  # noqa: BLE001 - the bus is gone either way
+                    pass
+                bus = None
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2, self.backoff_max_s)
+                continue
+            if msg is None:
+                continue
+            can_id, ext = msg.arbitration_id, msg.is_extended_id
+            for filters, on_frame, _, on_error in self._listeners:
+                if msg.is_error_frame or filters_match(filters, can_id, ext):
+                    try:
+                        on_frame(msg)
+                    except Exception as exc:  # noqa: BLE001 - a bug must not kill the receive thread
+                        on_error(exc)
+        if bus is not None:
+            bus.shutdown()
+
+
+_readers: dict = {}   # (interface, channel) -> BusReader
+
+
+def attach_reader(interface: str, channel: str, bitrate: int, backoff_min_s: float, backoff_max_s: float,
+                  filters, on_frame, on_state, on_error, shared: bool = True) -> BusReader:
+    """Attach a listener to the process's :class:`BusReader` for (interface, channel),
+    created by the first caller (whose bitrate and back-off it keeps), or, with
+    ``shared=False``, to a reader of its own. Release it with :func:`release_reader`."""
+    with _lock:
+        reader = _readers.get((interface, channel)) if shared else None
+        if reader is None:
+            reader = BusReader(interface, channel, bitrate, backoff_min_s, backoff_max_s,
+                               name=f"can_reader_{channel}")
+            if shared:
+                _readers[(interface, channel)] = reader
+        reader.attach(filters, on_frame, on_state, on_error)
+        return reader
+
+
+def release_reader(reader: BusReader, on_frame) -> None:
+    """Detach ``on_frame`` from ``reader``; the last listener stops it and closes the bus."""
+    with _lock:
+        left = reader.detach_listener(on_frame)
+        if not left and _readers.get((reader.interface, reader.channel)) is reader:
+            del _readers[(reader.interface, reader.channel)]
+    if not left:
+        reader.stop()

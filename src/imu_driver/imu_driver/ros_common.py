@@ -9,8 +9,8 @@ QoS per stream (the choice is part of the README contract):
   angles of its instant NaN for a controller, but the orientation stays right).
 * ``calibration``: RELIABLE, KEEP_LAST 1, TRANSIENT_LOCAL (latched): a node started
   late still receives the session's calibration.
-* ``joint_angles``: published RELIABLE, KEEP_LAST 10, VOLATILE, so the recorder gets
-  every instant; a controller should subscribe with :data:`CONTROLLER_QOS`
+* ``joint_angles``: published RELIABLE, KEEP_LAST 1000, VOLATILE, so the recorder gets
+  every instant even from a loaded host; a controller should subscribe with :data:`CONTROLLER_QOS`
   (BEST_EFFORT, KEEP_LAST 1: a late angle is worthless to it, it wants the newest).
 * ``/diagnostics``: RELIABLE, KEEP_LAST 10.
 """
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
@@ -97,6 +98,30 @@ def refuse_read_only_changes(node, read_only_names) -> None:
     node.add_on_set_parameters_callback(_check)
 
 
+class WarningThrottle:
+    """Per-message warnings at most once per ``period_s`` per kind of problem.
+
+    Checked here before the logger is called: rclpy's own ``throttle_duration_sec``
+    inspects the caller's frame on every call (0.1-1 ms), more than a whole sample's
+    processing, so a stream of late or bad samples made a busy node slower still.
+    """
+
+    def __init__(self, logger, period_s: float = 5.0):
+        self._logger = logger
+        self._period_s = float(period_s)
+        self._next = {}
+
+    def warning(self, key, text) -> bool:
+        """Log ``text`` (a string, or a callable building it, so nothing is formatted while
+        throttled) unless ``key`` was logged less than ``period_s`` ago; True if logged."""
+        now = time.monotonic()
+        if now < self._next.get(key, 0.0):
+            return False
+        self._next[key] = now + self._period_s
+        self._logger.warning(text() if callable(text) else text)
+        return True
+
+
 def default_environment() -> None:
     """Keep DDS on loopback unless the user chose otherwise."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -140,9 +165,18 @@ def spin_until_shutdown(executor, context=None) -> None:
     EventsExecutor, ``spin()`` ran no callbacks of a graph whose bridges publish from
     their receive threads, while ``spin_once`` serves them at once.
     """
+    import gc
+
     import rclpy
-    while rclpy.ok(context=context):
-        executor.spin_once(timeout_sec=0.1)
+    # What start-up built (modules, type supports, nodes, a simulated session) lives until
+    # the end: frozen, the cyclic collector never scans it again. Unfrozen, a full
+    # collection of a composed 7-IMU graph paused every callback for up to 86 ms.
+    gc.collect()
+    gc.freeze()
+    context = context if context is not None else rclpy.utilities.get_default_context()
+    spin_once = executor.spin_once
+    while context.ok():  # once per callback: rclpy.ok() would look the context up each time
+        spin_once(timeout_sec=0.1)
 
 
 def run_node(node_factory, args=None) -> int:
@@ -184,7 +218,7 @@ def run_node(node_factory, args=None) -> int:
 
 __all__ = ["IMU_QOS", "CALIBRATION_QOS", "JOINT_ANGLES_QOS", "CONTROLLER_QOS", "DIAGNOSTICS_QOS",
            "ParameterError", "stamp_to_ns", "ns_to_stamp", "declare", "refuse_read_only_changes",
-           "default_environment", "run_node", "make_executor", "spin_until_shutdown", "Parameter"]
+           "default_environment", "WarningThrottle", "run_node", "make_executor", "spin_until_shutdown", "Parameter"]
 
 
 # --- message conversions (quaternion order goes through imu_driver.rotations) -------------

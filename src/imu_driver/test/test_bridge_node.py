@@ -122,7 +122,7 @@ def test_faults_are_counted_and_bus_loss_recovers(ros):
         rig.silence("shank_r", 1.0)
         _spin_for(executor, 1.3)
         n_before = {s: len(got[s]) for s in SEGS}
-        assert rig.bus_off(0.4) == 4                                  # the four bridges' buses
+        assert rig.bus_off(0.4) == 1                                  # the four bridges share one bus reader
         _spin_for(executor, 0.45)
         n_down = len(diags)
         _spin_for(executor, 2.3, until=lambda: rig.finished.is_set())
@@ -262,7 +262,7 @@ def test_every_injected_fault_is_diagnosed_within_one_second_and_recovers(ros):
         rig.inject("garbage", "pelvis", 1)          # a corrupt frame
         _spin_for(executor, 2.9)
         t_bus = time.monotonic()
-        assert rig.bus_off(0.5) == 4
+        assert rig.bus_off(0.5) == 1  # the bridges share one bus reader
         _spin_for(executor, 2.6)
     finally:
         rig.stop()

@@ -28,11 +28,13 @@ import time
 
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Imu, JointState
 
 from imu_driver.contract import RIGHT_LEG_SEGMENTS, TOPIC_IMU, TOPIC_JOINT_ANGLES
-from imu_driver.ros_common import (IMU_QOS, JOINT_ANGLES_QOS, DiagnosticsPublisher, ParameterError, declare,
-                                   refuse_read_only_changes, run_node, stamp_to_ns)
+from imu_driver.imu_cdr import ORIENTATION, ORIENTATION_COVARIANCE, decode_imu, imu_fields
+from imu_driver.ros_common import (IMU_QOS, JOINT_ANGLES_QOS, DiagnosticsPublisher, ParameterError,
+                                   WarningThrottle, declare, refuse_read_only_changes, run_node)
 from imu_driver.rotations import xyzw_to_wxyz
 
 from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
@@ -54,7 +56,7 @@ class _Instant(PendingInstant):
         self.first_wall = first_wall
         self.overdue = False   # past the deadline at a timer tick: times out at the next one
         self.samples = {}   # seg -> w,x,y,z quaternion
-        self.headers = {}   # seg -> (stamp ns, std_msgs/Header)
+        self.headers = {}   # seg -> (stamp ns, header sec, nanosec, frame_id bytes)
         self.sigmas = {}    # seg -> 1-sigma inclination (rad) from orientation_covariance
 
 
@@ -129,13 +131,14 @@ class JointAngleNode(Node):
         self._joint_status = {n: (DiagnosticsPublisher.WARN, "no data yet") for n in self._names}
         self._last_extra_diag = -math.inf
         self._diag_dirty = False
+        self._warn = WarningThrottle(self.get_logger())  # per (problem, segment), 5 s
 
         self._pub = self.create_publisher(JointState, TOPIC_JOINT_ANGLES, JOINT_ANGLES_QOS)
         # Only the incompatible-QoS event per subscription (a useful warning), not rclpy's
         # default set: every event handler is one more waitable the executor rebuilds its
         # wait set with on each wake-up, i.e. per message.
         self._subs = [self.create_subscription(
-            Imu, f"{seg}/{TOPIC_IMU}", lambda msg, seg=seg: self._on_imu(msg, seg), IMU_QOS,
+            Imu, f"{seg}/{TOPIC_IMU}", lambda data, seg=seg: self._on_imu(data, seg), IMU_QOS, raw=True,
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
                                                        use_default_callbacks=False))
             for seg in self._segments]
@@ -172,17 +175,23 @@ class JointAngleNode(Node):
         return SetParametersResult(successful=True)
 
     # --- input ---------------------------------------------------------------------------
-    def _on_imu(self, msg: Imu, seg: str) -> None:
+    def _on_imu(self, data: bytes, seg: str) -> None:
+        # Raw subscription: the few fields needed are read from the CDR bytes (imu_cdr),
+        # ten times cheaper than rclpy building the message.
         now = time.monotonic()
         st = self._state[seg]
         st.received += 1
         st.last_wall = now
-        t_ns = stamp_to_ns(msg.header.stamp)
+        fields = decode_imu(data)
+        if fields is None:  # an encoding imu_cdr does not read: rclpy's deserialiser
+            fields = imu_fields(deserialize_message(data, Imu))
+        sec, nanosec, frame_id, v = fields
+        t_ns = sec * 1_000_000_000 + nanosec
         if not self._stamp_plausible(seg, t_ns, now):
             st.bad_stamp += 1
-            self.get_logger().warning(
+            self._warn.warning(("bad_stamp", seg), lambda: (
                 f"{seg}: stamp {t_ns * 1e-9:.3f} s is more than {_STAMP_JUMP_NS * 1e-9:.0f} s from the other "
-                f"segments' ({st.bad_stamp} rejected)", throttle_duration_sec=5.0)
+                f"segments' ({st.bad_stamp} rejected)"))
             return
         if self._last_published_ns is not None and t_ns <= self._last_published_ns + self._tol_ns:
             if st.absent:
@@ -193,9 +202,9 @@ class JointAngleNode(Node):
                 return
             st.late += 1
             st.last_late_wall = now
-            self.get_logger().warning(
+            self._warn.warning(("late", seg), lambda: (
                 f"{seg}: sample {t_ns * 1e-9:.3f} s arrived after its instant was published "
-                f"({st.late} dropped so far)", throttle_duration_sec=5.0)
+                f"({st.late} dropped so far)"))
             return
         if st.absent:
             st.absent = False
@@ -203,12 +212,11 @@ class JointAngleNode(Node):
         st.last_accept_wall = now
         if t_ns > st.newest_ns:
             st.newest_ns = t_ns
-        o = msg.orientation
-        q = xyzw_to_wxyz((o.x, o.y, o.z, o.w))
+        q = xyzw_to_wxyz(v[ORIENTATION])
         instant = self._instant_for(t_ns, seg, now)
         instant.samples[seg] = q
-        instant.headers[seg] = (t_ns, msg.header)
-        cov = msg.orientation_covariance
+        instant.headers[seg] = (t_ns, sec, nanosec, frame_id)
+        cov = v[ORIENTATION_COVARIANCE]
         if cov[0] == -1.0:
             # sensor_msgs/Imu: element 0 = -1 means "no orientation estimate in this message".
             instant.samples[seg] = (math.nan,) * 4
@@ -278,17 +286,16 @@ class JointAngleNode(Node):
                     st = self._state[s]
                     st.timeouts += 1
                     st.absent = True
-                    self.get_logger().warning(
+                    self._warn.warning(("deadline", s), lambda: (
                         f"{s}: no sample within {self._deadline_s * 1e3:.1f} ms of instant "
-                        f"{inst.key_ns * 1e-9:.3f} s; its joints are NaN until it returns",
-                        throttle_duration_sec=5.0)
+                        f"{inst.key_ns * 1e-9:.3f} s; its joints are NaN until it returns"))
             self._pending.pop(0)
             self._publish(inst, now)
 
     # --- output --------------------------------------------------------------------------
     def _publish(self, inst: _Instant, now: float) -> None:
         ref = next(s for s in self._segments if s in inst.headers)
-        stamp_ns, header = inst.headers[ref]
+        stamp_ns, sec, nanosec, frame_id = inst.headers[ref]
         sample = self._estimator.update_wxyz(stamp_ns * 1e-9, inst.samples, inst.sigmas)
         if self._last_published_ns is None or inst.key_ns > self._last_published_ns:
             self._last_published_ns = inst.key_ns
@@ -297,8 +304,7 @@ class JointAngleNode(Node):
         for s, q in inst.samples.items():
             if not math.isfinite(q[0] + q[1] + q[2] + q[3]):  # NaN or inf in any component
                 self._state[s].non_finite += 1
-                self.get_logger().warning(f"{s}: non-finite orientation in imu/data",
-                                          throttle_duration_sec=5.0)
+                self._warn.warning(("non_finite", s), f"{s}: non-finite orientation in imu/data")
         angles, sigma, over = suppress_uncertain(sample.angles, sample.sigma, sample.valid, self._max_sigma)
         positions = angles.tolist()
         efforts = sigma.tolist()
@@ -316,7 +322,8 @@ class JointAngleNode(Node):
                 self._joint_status[name] = status
                 changed = True
         msg = JointState()
-        msg.header = header
+        msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec   # the input's header
+        msg.header.frame_id = frame_id.decode("utf-8", "replace")
         msg.name = self._names
         msg.position = positions
         msg.effort = efforts

@@ -1,0 +1,67 @@
+"""imu_driver.imu_cdr against rclpy's own serialiser (real type support, no ROS graph)."""
+import math
+import struct
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import Imu
+
+from imu_driver import imu_cdr
+
+floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+def _message(sec, nanosec, frame_id, values):
+    m = Imu()
+    m.header.stamp.sec, m.header.stamp.nanosec = sec, nanosec
+    m.header.frame_id = frame_id
+    m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w = values[0:4]
+    m.orientation_covariance = list(values[4:13])
+    m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z = values[13:16]
+    m.angular_velocity_covariance = list(values[16:25])
+    m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z = values[25:28]
+    m.linear_acceleration_covariance = list(values[28:37])
+    return m
+
+
+def _same(a, b):
+    return len(a) == len(b) and all((math.isnan(x) and math.isnan(y)) or x == y for x, y in zip(a, b))
+
+
+@settings(max_examples=300, deadline=None)
+@given(sec=st.integers(-2**31, 2**31 - 1), nanosec=st.integers(0, 2**32 - 1),
+       frame_id=st.text(st.characters(blacklist_characters="\x00"), max_size=40),  # a ROS string is a C string
+       values=st.lists(floats, min_size=37, max_size=37))
+def test_decode_matches_rclpy_serialisation(sec, nanosec, frame_id, values):
+    m = _message(sec, nanosec, frame_id, values)
+    data = serialize_message(m)
+    got = imu_cdr.decode_imu(data)
+    assert got is not None
+    g_sec, g_ns, g_frame, g_values = got
+    assert (g_sec, g_ns) == (sec, nanosec)
+    assert g_frame.decode("utf-8") == frame_id
+    assert _same(g_values, values)
+    # The fallback for other encodings gives the same tuple from the message itself.
+    f_sec, f_ns, f_frame, f_values = imu_cdr.imu_fields(m)
+    assert (f_sec, f_ns, f_frame) == (sec, nanosec, g_frame) and _same(f_values, values)
+    assert _same(g_values[imu_cdr.ORIENTATION], values[0:4])
+    assert _same(g_values[imu_cdr.LINEAR_ACCELERATION_COVARIANCE], values[28:37])
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=400))
+def test_arbitrary_bytes_never_raise(data):
+    got = imu_cdr.decode_imu(b"\x00\x01\x00\x00" + data)
+    assert got is None or len(got[3]) == 37
+
+
+def test_truncated_and_foreign_encodings_are_refused():
+    data = serialize_message(_message(1, 2, "thigh_r", [0.5] * 37))
+    for n in range(len(data)):
+        assert imu_cdr.decode_imu(data[:n]) is None          # every truncation is refused
+    assert imu_cdr.decode_imu(b"\x00\x00" + data[2:]) is None   # big-endian CDR: the fallback's job
+    assert imu_cdr.decode_imu(b"\x00\x07" + data[2:]) is None   # XCDR2
+    # A frame_id length pointing past the end.
+    bad = data[:12] + struct.pack("<I", 10_000) + data[16:]
+    assert imu_cdr.decode_imu(bad) is None
