@@ -43,6 +43,7 @@ def _msg(kind):
 
 def subscriber_process(kind, qos, seconds):
     import rclpy
+    import rclpy.executors
     from imu_driver.ros_common import make_executor
     rclpy.init()
     node = rclpy.create_node("cost_sub")
@@ -51,9 +52,12 @@ def subscriber_process(kind, qos, seconds):
     ex = make_executor()
     ex.add_node(node)
     end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        ex.spin_once(timeout_sec=0.1)
-    rclpy.shutdown()
+    try:
+        while time.monotonic() < end and rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass  # terminated by the measuring process
+    rclpy.try_shutdown()
 
 
 def publish_cost(kind, qos, where, n, period_s):
