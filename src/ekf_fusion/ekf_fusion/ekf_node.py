@@ -91,6 +91,7 @@ class EkfNode(Node):
         self._out_frame = None
         self._cov_cache = {}
         self._warn = WarningThrottle(self.get_logger())  # per status kind, 5 s
+        self._local_listeners = []   # add_local_listener
 
         self.pub = self.create_publisher(Imu, contract.TOPIC_IMU, IMU_QOS)
         self.create_subscription(Imu, contract.TOPIC_IMU_RAW, self._on_imu, IMU_QOS, raw=True)
@@ -205,8 +206,25 @@ class EkfNode(Node):
             raw_values[ANGULAR_VELOCITY_COVARIANCE], r)
         out.linear_acceleration_covariance = self._rotated_covariance_cached(
             raw_values[LINEAR_ACCELERATION_COVARIANCE], r)
-        self.pub.publish(out)
+        listeners = self._local_listeners
+        if listeners:
+            # Composed with its consumer (validation.graph): hand the sample over directly,
+            # as rclcpp's intra-process delivery would, and use DDS only for the others.
+            fields = imu_fields(out)
+            for deliver in listeners:
+                deliver(fields)
+            if self.pub.get_subscription_count():
+                self.pub.publish(out)
+        else:
+            self.pub.publish(out)
         self.published += 1
+
+    def add_local_listener(self, deliver) -> None:
+        """Composition in one process (``validation.graph``): ``deliver(fields)`` gets every
+        ``imu/data`` sample, as :func:`imu_driver.imu_cdr.decode_imu` fields, in the executor
+        thread right after it is computed, without a DDS round trip; ``imu/data`` is still
+        published whenever a DDS subscriber (recorder, another process) listens."""
+        self._local_listeners.append(deliver)
 
     def _rotated_covariance_cached(self, cov, r: np.ndarray) -> np.ndarray:
         """:func:`segment_frame.covariances_in_segment` of one covariance (9 floats), memoised

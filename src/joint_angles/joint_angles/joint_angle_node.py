@@ -185,6 +185,26 @@ class JointAngleNode(Node):
         fields = decode_imu(data)
         if fields is None:  # an encoding imu_cdr does not read: rclpy's deserialiser
             fields = imu_fields(deserialize_message(data, Imu))
+        self._on_fields(fields, seg, now, st)
+
+    def take_local_input(self, seg: str):
+        """Composition in one process (``validation.graph``): stop taking ``<seg>/imu/data``
+        over DDS and return ``deliver(fields)`` for that segment's EKF node to call
+        (:meth:`ekf_fusion.ekf_node.EkfNode.add_local_listener`)."""
+        i = self._segments.index(seg)
+        if self._subs[i] is not None:
+            self.destroy_subscription(self._subs[i])
+            self._subs[i] = None
+        state = self._state[seg]
+
+        def deliver(fields):
+            now = time.monotonic()
+            state.received += 1
+            state.last_wall = now
+            self._on_fields(fields, seg, now, state)
+        return deliver
+
+    def _on_fields(self, fields, seg: str, now: float, st) -> None:
         sec, nanosec, frame_id, v = fields
         t_ns = sec * 1_000_000_000 + nanosec
         if not self._stamp_plausible(seg, t_ns, now):

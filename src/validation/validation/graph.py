@@ -50,6 +50,9 @@ class GraphConfig:
     # imu/data_raw has this many subscribers, so a recorder in another process misses nothing.
     wait_subscribers: int = 0
     wait_subscribers_timeout_s: float = 20.0
+    # EKF and joint-angle nodes composed here: the EKFs hand imu/data to the joint-angle
+    # node directly (still published over DDS whenever another process subscribes).
+    intra_process: bool = True
 
 
 def _wait_for_subscribers(nodes: dict, segs, count: int, timeout_s: float, context=None) -> None:
@@ -119,6 +122,10 @@ def build_graph(cfg: GraphConfig, context=None) -> dict:
             nodes[f"{seg}/ekf_node"] = EkfNode(namespace=f"/{seg}", **common)
     if "joint_angles" in cfg.stages:
         nodes["joint_angle_node"] = JointAngleNode(parameter_overrides=[P("segments", segs)], **common)
+    if cfg.intra_process and "ekf" in cfg.stages and "joint_angles" in cfg.stages:
+        ja = nodes["joint_angle_node"]
+        for seg in segs:
+            nodes[f"{seg}/ekf_node"].add_local_listener(ja.take_local_input(seg))
     if cfg.record and "record" in cfg.stages:
         from validation.record import RecorderNode
         rec_over = [P("output", cfg.record), P("segments", segs), P("board_ids", ids),
@@ -162,6 +169,9 @@ def add_graph_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sensor-calibration-dir", default="", help="directory of the boards' sensor calibrations, board_<id>.yaml (calibration sensor_calibration)")
     parser.add_argument("--stages", default=",".join(STAGES),
                         help=f"comma-separated stages to run in this process (default all: {','.join(STAGES)})")
+    parser.add_argument("--no-intra-process", action="store_true",
+                        help="EKF and joint-angle nodes composed here talk over DDS like separate processes "
+                             "(default: the EKFs hand imu/data to the joint-angle node directly)")
     parser.add_argument("--subject", default="", help="subject id stored in the bag")
     parser.add_argument("--session", default="", help="session id stored in the bag")
 
@@ -179,7 +189,8 @@ def config_from_args(ns) -> GraphConfig:
     return GraphConfig(segments=segs, board_ids=ids, interface=ns.interface, channel=ns.channel,
                        rate_hz=ns.rate, record=ns.record, session_file=ns.session_file,
                        sensor_calibration_dir=ns.sensor_calibration_dir, subject_id=ns.subject,
-                       session_id=ns.session, stages=tuple(x.strip() for x in ns.stages.split(",") if x.strip()))
+                       session_id=ns.session, stages=tuple(x.strip() for x in ns.stages.split(",") if x.strip()),
+                       intra_process=not ns.no_intra_process)
 
 
 def main(args=None) -> None:
