@@ -62,7 +62,7 @@ class _Instant(PendingInstant):
 
 class _SegmentState:
     __slots__ = ("newest_ns", "last_wall", "received", "late", "non_finite", "timeouts", "absent",
-                 "last_late_wall", "bad_stamp", "last_accept_wall")
+                 "last_late_wall", "bad_stamp", "last_accept_wall", "period_ns")
 
     def __init__(self):
         self.newest_ns = -1
@@ -75,6 +75,7 @@ class _SegmentState:
         self.last_late_wall = -math.inf
         self.bad_stamp = 0
         self.last_accept_wall = -math.inf
+        self.period_ns = 0        # the latest stamp step, for the tolerance check
 
 
 class JointAngleNode(Node):
@@ -231,6 +232,8 @@ class JointAngleNode(Node):
             self.get_logger().info(f"{seg}: samples again, its joints resume")
         st.last_accept_wall = now
         if t_ns > st.newest_ns:
+            if st.newest_ns > 0:
+                st.period_ns = t_ns - st.newest_ns
             st.newest_ns = t_ns
         q = xyzw_to_wxyz(v[ORIENTATION])
         instant = self._instant_for(t_ns, seg, now)
@@ -401,6 +404,12 @@ class JointAngleNode(Node):
         if silent:
             worst = DiagnosticsPublisher.ERROR if len(silent) == len(self._segments) else DiagnosticsPublisher.WARN
             return worst, f"no imu/data for > 1 s from {', '.join(silent)}", values
+        periods = [st.period_ns for st in self._state.values() if st.period_ns > 0]
+        if periods and 2 * self._tol_ns >= min(periods):
+            # Consecutive samples of one segment would fall into one instant.
+            return (DiagnosticsPublisher.ERROR,
+                    f"sync_tolerance_s {self._tol_ns * 1e-6:.2f} ms is not below half the "
+                    f"{min(periods) * 1e-6:.2f} ms sample period: instants merge; lower it", values)
         return worst, "all segments streaming", values
 
 

@@ -105,6 +105,23 @@ def test_nan_orientation_invalidates_its_joints_and_is_diagnosed(harness):
                                         for st in arr.status), timeout=2.0)
 
 
+def test_a_tolerance_not_below_half_the_sample_period_is_an_error(harness):
+    # 6 ms tolerance at 100 Hz: two consecutive samples of a segment could share an instant.
+    make_node(harness, deadline_s=0.5, sync_tolerance_s=0.006, diagnostics_period_s=0.2)
+    harness.imu_publishers(RIGHT_LEG_SEGMENTS)
+    harness.record()
+    harness.start()
+    harness.wait_matched()
+    for k in range(10):
+        ori, _ = posture(k)
+        for seg in RIGHT_LEG_SEGMENTS:
+            harness.publish(seg, T0_NS + k * PERIOD_NS, ori[seg])
+    assert harness.wait_for(lambda: any(
+        st.name.endswith(": inputs") and st.level == b"\x02" and "instants merge" in st.message
+        and "10.00 ms sample period" in st.message
+        for _, arr in harness.diagnostics for st in arr.status), timeout=3.0)
+
+
 def test_bad_parameters_refuse_to_start(harness):
     with pytest.raises(ParameterError, match="segments"):
         JointAngleNode(context=harness.context, parameter_overrides=[Parameter("segments", value=["pelvis", "hand"])])

@@ -121,7 +121,10 @@ def build_graph(cfg: GraphConfig, context=None) -> dict:
         for seg in segs:
             nodes[f"{seg}/ekf_node"] = EkfNode(namespace=f"/{seg}", **common)
     if "joint_angles" in cfg.stages:
-        nodes["joint_angle_node"] = JointAngleNode(parameter_overrides=[P("segments", segs)], **common)
+        # Samples of one instant share a stamp (one SYNC clock per bus); the tolerance must stay
+        # below half the sample period: 2 ms up to 125 Hz, a quarter period above.
+        nodes["joint_angle_node"] = JointAngleNode(parameter_overrides=[
+            P("segments", segs), P("sync_tolerance_s", min(0.002, 0.25 / float(cfg.rate_hz)))], **common)
     if cfg.intra_process and "ekf" in cfg.stages and "joint_angles" in cfg.stages:
         ja = nodes["joint_angle_node"]
         for seg in segs:
