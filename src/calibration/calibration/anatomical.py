@@ -22,12 +22,16 @@ Method (thesis section 4.1.4-4.1.5, slips corrected, extended; see the package R
    component during the movement is negative along the segment's y (left leg:
    positive). Hip flexion mixed into the abduction tilts this axis by atan(share).
 3. Within a leg (knee straight in the abduction) eqs. 14-15 between the thigh and
-   each distal sensor give their heading relative to the thigh (:func:`relative_heading`).
+   each distal sensor give their heading relative to the thigh (:func:`relative_heading`),
+   on the rates in each sensor's start-of-movement frame (:func:`spatial_rates`,
+   :func:`leg_relative_headings`).
 4. ``squat``: the knee flexion axis (thigh +y) from the plane of the thigh's and
    shank's long axes (:func:`knee_axis_heading`), combined with the thigh's abduction
    axis by weighted least squares; shank and foot follow by 3.
-5. Pelvis: the forward-pitch axis (+y) of the ``trunk_bow`` and of the squat's trunk
-   lean, from the rotation vectors of the integrated orientation (:func:`pitch_axis_heading`).
+5. Pelvis: the ``trunk_bow``'s level hip line (+y), the body axis perpendicular to
+   every up direction the sensor sees in the bow, from the integrated gyro and from the
+   accelerometer (:func:`hip_line_heading`); the rotation axes of bow and squat
+   (:func:`pitch_axis_heading`) check it.
 6. ``q_segment_sensor = Rz(-h) · q_G_sensor`` with ``h`` the heading of the segment's
    x axis in ``G``.
 """
@@ -91,6 +95,8 @@ class CalibrationThresholds:
     knee_axis_sd_deg: float = 1.5         # prior heading uncertainty of the knee axis (WLS weight)
     abduction_axis_sd_deg: float = 6.0    # prior heading uncertainty of the abduction axis (WLS weight)
     max_pelvis_axes_disagreement_deg: float = 15.0  # bow vs squat pelvis axis
+    max_pelvis_gyro_accel_disagreement_deg: float = 6.0  # hip line from gyro vs from accelerometer
+    max_hip_line_tilt_rms_deg: float = 1.5  # up out of the bow's plane (sway sideways): ~3° heading at 30°
     min_pelvis_squat_deg: float = 8.0     # pelvis tilt in the squat worth using for its heading
     # Phase detection (which movement a block is): see _classify_movement.
     min_block_rate_rad_s: float = 0.15    # mean rate of the moving group
@@ -527,6 +533,21 @@ def relative_heading(omega_g_proximal: np.ndarray, omega_g_distal: np.ndarray, g
     return float(np.angle(z)), float(np.abs(np.sum(w * unit)) / np.sum(w))
 
 
+def spatial_rates(t, omega) -> tuple:
+    """Angular velocity in the frame the sensor had at the window start, and that orientation history.
+
+    ``t`` (M,) s, ``omega`` (M, 3) rad/s bias-corrected body rates (sensor frame) over
+    a movement that starts and ends in the same pose (:func:`_integrate_gyro`). Two
+    segments that turn together have the same angular velocity in a common fixed frame,
+    whatever their relative orientation: comparing body rates instead assumes that
+    relative orientation is the static one, which a bent knee, the stance leg's lean
+    carried into the foot or the hip rotation mixed into an abduction break at second
+    order (about 1° on the foot). Returns ``(rates (M, 3) rad/s, Rotation (M))``.
+    """
+    r = _integrate_gyro(t, omega)
+    return r.apply(omega), r
+
+
 def _integrate_gyro(t, omega, returns=True):
     """Orientation (Rotation, M) of a sensor relative to its first sample from body rates (M, 3) rad/s.
 
@@ -607,6 +628,38 @@ def _static_end_check(seg, q_segment_sensor, accel, static_end, quality, th):
                                f"or posture changed; check the strap", redo=required_phases([seg]))
 
 
+def leg_relative_headings(t, gyro, g_frames, proximal, phase_name, quality=None,
+                          thresholds: CalibrationThresholds = CalibrationThresholds()) -> dict:
+    """Heading of each distal segment relative to ``proximal`` (rad) from a movement they make together.
+
+    ``t`` (M,) s; ``gyro``: seg → (M, 3) bias-corrected rad/s (sensor frames) over the
+    movement (the abduction: knee straight, the leg turning as one piece, starting and
+    ending in the static pose); ``g_frames``: seg → q_G_sensor. Eqs. 14-15
+    (:func:`relative_heading`) on the rates in the frame each sensor had at the start
+    (:func:`spatial_rates`), so that a knee bent or an ankle turned since the static
+    posture does not tilt one segment's rates against the other's. Returns seg → delta
+    (rad), ``h_distal = h_proximal + delta``; metrics go to ``quality[seg]`` if given.
+    Raises :class:`CalibrationError` naming ``phase_name`` if the segments did not turn
+    together.
+    """
+    th = thresholds
+    rates = {s: g_frames[s].apply(spatial_rates(t, gyro[s])[0]) for s in gyro}
+    out = {}
+    for s in gyro:
+        if s == proximal:
+            continue
+        d, consistency = relative_heading(rates[proximal], rates[s])
+        if quality is not None:
+            quality.setdefault(s, {}).update({"relative_heading_to_thigh_deg": float(np.degrees(d)),
+                                              "relative_heading_consistency": consistency})
+        if consistency < th.min_relative_consistency:
+            raise CalibrationError(f"{s} and {proximal} did not turn together in '{phase_name}' (consistency "
+                                   f"{consistency:.2f} < {th.min_relative_consistency}): keep the knee straight "
+                                   f"and the ankle relaxed", redo=[phase_name])
+        out[s] = d
+    return out
+
+
 def _leg_headings(side, segs, t, gyro, g_frames, bias, headings, quality, phases, th):
     """Headings of one leg's segments from the abduction (shape) anchored by the squat's knee axis.
 
@@ -620,19 +673,9 @@ def _leg_headings(side, segs, t, gyro, g_frames, bias, headings, quality, phases
     thigh, shank = f"thigh_{side}", f"shank_{side}"
     abd = abduction_phase(side)
     a0, a1 = phases[abd]
-    omega = {s: g_frames[s].apply(gyro[s][a0:a1] - bias[s]) for s in segs}
     delta = {thigh: 0.0}
-    for s in segs:
-        if s == thigh:
-            continue
-        d, consistency = relative_heading(omega[thigh], omega[s])
-        quality[s]["relative_heading_to_thigh_deg"] = float(np.degrees(d))
-        quality[s]["relative_heading_consistency"] = consistency
-        if consistency < th.min_relative_consistency:
-            raise CalibrationError(f"{s} and {thigh} did not turn together in '{abd}' (consistency "
-                                   f"{consistency:.2f} < {th.min_relative_consistency}): keep the knee straight "
-                                   f"and the ankle relaxed", redo=[abd])
-        delta[s] = d
+    delta.update(leg_relative_headings(t[a0:a1], {s: gyro[s][a0:a1] - bias[s] for s in segs}, g_frames, thigh,
+                                       abd, quality, th))
     q0, q1 = phases[PHASE_SQUAT]
     h_knee, km = knee_axis_heading(t[q0:q1], gyro[thigh][q0:q1] - bias[thigh], gyro[shank][q0:q1] - bias[shank],
                                    g_frames[thigh], g_frames[shank], delta[shank])
@@ -723,9 +766,9 @@ def calibrate(t, gyro, accel, segments, phases=None,
         headings.update(_leg_headings(side, segs, t, gyro, g_frames, result.gyro_bias, headings,
                                       result.quality, phases, th))
     if "pelvis" in segments:
-        headings["pelvis"] = _pelvis_heading(t, gyro, g_frames, result.gyro_bias, result.quality, phases, th)
+        headings["pelvis"] = _pelvis_heading(t, gyro, accel, g_frames, result.gyro_bias, result.quality, phases, th)
     for seg in segments:
-        rot = Rotation.from_euler("z", -headings[seg]) * g_frames[seg]
+        rot = _message_stable(Rotation.from_euler("z", -headings[seg]) * g_frames[seg])
         _static_end_check(seg, rot, accel[seg], static_end, result.quality[seg], th)
         result.segment_from_sensor[seg] = rot
     ref = (s0 + s1 - 1) // 2
@@ -734,6 +777,22 @@ def calibrate(t, gyro, accel, segments, phases=None,
     result.phases = {k: (float(t[i0]), float(t[i1 - 1])) for k, (i0, i1) in phases.items()}
     result.phases[PHASE_STATIC] = (float(t[s0]), float(t[s1 - 1]))
     return result
+
+
+def _message_stable(rot):
+    """``rot`` with a quaternion that survives ``Rotation.from_quat(rot.as_quat())`` bit for bit.
+
+    The result goes out as a message (four doubles) and comes back through ``from_quat``,
+    which renormalises: a result used directly and the same result read back from a bag
+    must be the same rotation, to the last bit (reprocessing reproduces the live run).
+    """
+    for _ in range(4):
+        q = rot.as_quat()
+        back = Rotation.from_quat(q)
+        if np.array_equal(back.as_quat(), q):
+            return back
+        rot = back
+    return rot
 
 
 def pitch_axis_heading(t, gyro, q_g_sensor) -> tuple:
@@ -758,37 +817,104 @@ def pitch_axis_heading(t, gyro, q_g_sensor) -> tuple:
     return float(np.arctan2(total[1], total[0]) - np.pi / 2.0), metrics
 
 
-def _pelvis_heading(t, gyro, g_frames, bias, quality, phases, th):
-    """Pelvis heading: forward pitch axes of the bow and (if done) the squat, weighted by range².
+def _level_line(up):
+    """Body axis that stays horizontal while ``up`` (M, 3) (world up in body coordinates) sweeps.
 
-    The obliquity a subject mixes in is a fraction of a degree to a few degrees whatever
-    the range, so each axis's heading error scales as 1/range: inverse-variance weights
-    ∝ range². The bow's eq. 14-15 checks (rate, one axis, direction) still apply.
+    The normal of the plane through the origin that the unit up vectors span (smallest
+    eigenvector of their second moment), made horizontal in the rest pose, and the rms
+    angle (deg) of the up vectors out of that plane.
+    """
+    vals, vecs = np.linalg.eigh(up.T @ up)
+    y = vecs[:, 0].copy()
+    y[2] = 0.0
+    n = float(np.linalg.norm(y))
+    tilt_rms = float(np.degrees(np.arcsin(min(1.0, np.sqrt(max(vals[0], 0.0) / up.shape[0])))))
+    return (y / n if n > 0 else np.array([0.0, 1.0, 0.0])), tilt_rms
+
+
+def hip_line_heading(t, gyro, accel, q_g_sensor) -> tuple:
+    """Heading (rad) of the pelvis x axis in G from a trunk bow: the hip line stays level.
+
+    ``gyro`` (M, 3) rad/s bias-corrected and ``accel`` (M, 3) m/s², sensor frame, over a
+    bow that starts upright in the static pose (``q_g_sensor`` from it). Bending at the
+    hips with straight knees and the feet down turns the pelvis about the line through
+    the hip centres (its y axis) while that line stays level; a twist of the trunk
+    turns the pelvis about the vertical, which leaves the line level too (pelvic angles
+    in the rotation-obliquity-tilt order, Baker 2001). So the pelvis y is the body axis
+    perpendicular to every up direction the sensor sees: the normal of the plane that
+    world up, in body coordinates, sweeps. Unlike the rotation axis (:func:`pitch_axis_heading`,
+    which keeps about half of a twist ψ as a heading error ψ/2 through the rotations'
+    product), this needs no order of the rotations; only obliquity (the hip line
+    tilting) moves it, by about obliquity / bow angle. Up is taken twice: from the
+    integrated gyro (start pose from gravity) and from the accelerometer (whose
+    accelerations in a bow lie in the sagittal plane, i.e. in that plane); the heading
+    is their mean as unit vectors. The sign: bending forward is a positive rotation
+    about +y, so up moves towards the pelvis's -x. Returns ``(heading, metrics)``.
+    """
+    z = np.array([0.0, 0.0, 1.0])
+    f0 = q_g_sensor.inv().apply(z)
+    up_gyro = q_g_sensor.apply(_integrate_gyro(t, gyro).inv().apply(f0))
+    up_accel = q_g_sensor.apply(accel / np.maximum(np.linalg.norm(accel, axis=1, keepdims=True), 1e-9))
+    headings, metrics = [], {}
+    for name, up in (("gyro", up_gyro), ("accel", up_accel)):
+        y, tilt_rms = _level_line(up)
+        x = np.cross(y, z)
+        if float(np.mean(up_gyro @ x)) > 0.0:   # the gyro's up: free of accelerations
+            x = -x
+        headings.append(float(np.arctan2(x[1], x[0])))
+        metrics[f"hip_line_tilt_rms_{name}_deg"] = tilt_rms
+        metrics[f"hip_line_heading_{name}_deg"] = float(np.degrees(headings[-1]))
+    metrics["hip_line_gyro_accel_disagreement_deg"] = float(np.degrees(abs(_wrap(headings[0] - headings[1]))))
+    return _weighted_heading(headings, [1.0, 1.0]), metrics
+
+
+def _pelvis_heading(t, gyro, accel, g_frames, bias, quality, phases, th):
+    """Pelvis heading from the bow's level hip line (:func:`hip_line_heading`); the squat checks it.
+
+    The squat also tilts the pelvis forward, but with bent knees the hip line is free to
+    tilt (obliquity of a degree or two over a pelvis tilt of ~15°, against a fraction of
+    a degree over ~40° in a straight-knee bow), so it only serves as a plausibility
+    check (rotation axes of bow and squat within ``max_pelvis_axes_disagreement_deg``).
+    The bow's checks (one-sided about one axis, hip line level, gyro and accelerometer
+    agreeing) apply.
     """
     seg = "pelvis"
     b0, b1 = phases[PHASE_TRUNK_BOW]
-    h_bow, mb = pitch_axis_heading(t[b0:b1], gyro[seg][b0:b1] - bias[seg], g_frames[seg])
+    w_bow = gyro[seg][b0:b1] - bias[seg]
+    h_axis, mb = pitch_axis_heading(t[b0:b1], w_bow, g_frames[seg])
     quality[seg].update({f"bow_{k}": v for k, v in mb.items()})
     if mb["pitch_axis_consistency"] < th.min_axis_consistency:
         raise CalibrationError(f"pelvis: bow not one-sided about one axis (consistency "
                                f"{mb['pitch_axis_consistency']:.2f} < {th.min_axis_consistency}); bow forward "
                                f"from upright and come back, without leaning back", redo=[PHASE_TRUNK_BOW])
+    h_bow, ml = hip_line_heading(t[b0:b1], w_bow, accel[seg][b0:b1], g_frames[seg])
+    quality[seg].update({f"bow_{k}": v for k, v in ml.items()})
+    tilt = max(ml["hip_line_tilt_rms_gyro_deg"], ml["hip_line_tilt_rms_accel_deg"])
+    if tilt > th.max_hip_line_tilt_rms_deg:
+        raise CalibrationError(f"pelvis: bow not in one plane (up {tilt:.1f}° rms out of it in "
+                               f"'{PHASE_TRUNK_BOW}', limit {th.max_hip_line_tilt_rms_deg}°): bow with both knees "
+                               f"straight and both feet flat, without leaning or swaying sideways",
+                               redo=[PHASE_TRUNK_BOW])
+    if ml["hip_line_gyro_accel_disagreement_deg"] > th.max_pelvis_gyro_accel_disagreement_deg:
+        raise CalibrationError(f"pelvis: forward direction in '{PHASE_TRUNK_BOW}' differs by "
+                               f"{ml['hip_line_gyro_accel_disagreement_deg']:.1f}° between gyro and accelerometer "
+                               f"(limit {th.max_pelvis_gyro_accel_disagreement_deg}°): sensor loose or faulty; "
+                               f"check the strap and redo", redo=[PHASE_TRUNK_BOW])
+    quality[seg]["heading_from"] = "trunk_bow (level hip line)"
     if PHASE_SQUAT not in phases:
         return h_bow
     q0, q1 = phases[PHASE_SQUAT]
     h_sq, ms = pitch_axis_heading(t[q0:q1], gyro[seg][q0:q1] - bias[seg], g_frames[seg])
     quality[seg].update({f"squat_{k}": v for k, v in ms.items()})
     if (ms["pitch_axis_consistency"] < th.min_axis_consistency or ms["pitch_range_deg"] < th.min_pelvis_squat_deg):
-        quality[seg]["heading_from"] = "trunk_bow (squat pelvis tilt too small or not one-sided)"
         return h_bow
-    disagreement = float(np.degrees(abs(_wrap(h_sq - h_bow))))
+    disagreement = float(np.degrees(abs(_wrap(h_sq - h_axis))))
     quality[seg]["bow_squat_disagreement_deg"] = disagreement
     if disagreement > th.max_pelvis_axes_disagreement_deg:
         raise CalibrationError(f"pelvis: forward direction from '{PHASE_TRUNK_BOW}' and '{PHASE_SQUAT}' differ by "
                                f"{disagreement:.1f}° (limit {th.max_pelvis_axes_disagreement_deg}°): bow and "
                                f"squat without twisting or leaning sideways", redo=[PHASE_TRUNK_BOW, PHASE_SQUAT])
-    quality[seg]["heading_from"] = "trunk_bow + squat (WLS)"
-    return _weighted_heading([h_bow, h_sq], [mb["pitch_range_deg"] ** 2, ms["pitch_range_deg"] ** 2])
+    return h_bow
 
 
 def _check_leg_agreement(quality, segments, th):

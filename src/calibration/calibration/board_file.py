@@ -4,7 +4,9 @@ The schema is owned by :mod:`imu_driver.sensor_calibration` (the bridge reads it
 ``format: marcha_sensor_calibration``, ``version: 1``). This module fills it from a
 :class:`calibration.sensor_model.SensorFit` and adds information keys the bridge
 ignores: ``firmware_version``, ``accel_scale``, ``misalignment_used``, per-face
-``residuals`` and the face means. No rclpy here.
+``residuals``, the face means and, when fitted, ``gyro_correction`` (3×3 ``K``,
+``g = K·(g_nominal − gyro_bias)``, :func:`calibration.sensor_model.fit_gyro_correction`)
+with ``gyro_correction_fit`` (the bridge applies it). No rclpy here.
 """
 from __future__ import annotations
 
@@ -36,11 +38,12 @@ def _plain(v):
 
 
 def write_board_file(path: str, fit: SensorFit, board_id: int, accel_range_g: int, gyro_range_dps: int,
-                     firmware_version: str = "", segment: str = "", positions=()) -> SensorCalibration:
+                     firmware_version: str = "", segment: str = "", positions=(), gyro_fit=None) -> SensorCalibration:
     """Validate through the bridge's own class, then write atomically. Returns that object."""
     cal = SensorCalibration(board_id=board_id, accel_range_g=accel_range_g, gyro_range_dps=gyro_range_dps,
                             accel_offset_mps2=fit.accel_offset_m_s2, accel_correction=fit.accel_correction,
                             gyro_bias_radps=fit.gyro_bias_rad_s,
+                            gyro_correction=fit.gyro_correction if gyro_fit and gyro_fit.get("used") else None,
                             accel_residual_std_mps2=fit.residuals.get("accel_residual_std_m_s2",
                                                                       fit.residuals.get("accel_norm_rms_m_s2")),
                             gyro_residual_std_radps=fit.residuals.get("gyro_bias_residual_std_rad_s"),
@@ -50,6 +53,8 @@ def write_board_file(path: str, fit: SensorFit, board_id: int, accel_range_g: in
     data["firmware_version"] = str(firmware_version)
     data["accel_scale"] = [float(v) for v in fit.accel_scale]
     data["residuals"] = _plain(fit.residuals)
+    if gyro_fit is not None:
+        data["gyro_correction_fit"] = _plain(gyro_fit)   # gyro_correction itself: cal.to_dict()
     data["faces"] = {p.face: {"accel_mean_mps2": _plain(p.accel_mean), "gyro_mean_radps": _plain(p.gyro_mean),
                               "samples": int(p.n)} for p in positions}
     write_yaml_atomically(path, data,
@@ -62,5 +67,6 @@ def read_board_file(path: str) -> tuple:
     cal = load_sensor_calibration(path)
     with open(path, encoding="utf-8") as fh:
         data = yaml.safe_load(fh)
-    extra = {k: data[k] for k in ("firmware_version", "accel_scale", "residuals", "faces") if k in data}
+    extra = {k: data[k] for k in ("firmware_version", "accel_scale", "residuals", "faces", "gyro_correction",
+                                  "gyro_correction_fit") if k in data}
     return cal, extra

@@ -29,7 +29,8 @@ from imu_driver.ros_common import (CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, de
                                    refuse_read_only_changes, run_node)
 
 from .board_file import write_board_file
-from .sensor_model import FACES, PositionStats, SensorCalibrationError, face_of, fit_six_position
+from .sensor_model import (FACES, PositionStats, SensorCalibrationError, accept_gyro_correction, face_of,
+                           fit_six_position)
 
 FACE_HINT = {
     "z_up": "board flat, component side (sensor +z) up",
@@ -41,6 +42,11 @@ FACE_HINT = {
 }
 # Evaluate the hold window every this many samples (data-driven, independent of wall time).
 EVALUATE_EVERY = 10
+# The whole capture is kept for the gyro fit (the turns between the faces); beyond this many
+# samples (~33 min at 100 Hz) it is dropped and the file carries no gyro correction.
+MAX_STREAM_SAMPLES = 200_000
+# A gyro correction is kept only if it explains the turns to within this (rms of the gravity
+# direction after integrating each turn; the faces' own placement errors give ~0.5°).
 
 
 class SensorCalibrationNode(Node):
@@ -101,6 +107,8 @@ class SensorCalibrationNode(Node):
         self._result_path = None
         self._fit = None
         self._stamps.clear(), self._accel.clear(), self._gyro.clear()
+        self._stream = ([], [], [])   # every sample of the capture: t (s), accel, gyro (nominal)
+        self._windows = []            # (i0, i1) of each accepted face in the stream, capture order
 
     def _next_face(self):
         return next((f for f in FACES if f not in self._positions), None)
@@ -164,6 +172,13 @@ class SensorCalibrationNode(Node):
         if self._stamps and t <= self._stamps[-1]:
             return
         self._stamps.append(t), self._accel.append(a), self._gyro.append(g)
+        if self._stream is not None:
+            for buf, v in zip(self._stream, (t, a, g)):
+                buf.append(v)
+            if len(self._stream[0]) > MAX_STREAM_SAMPLES:
+                self._stream = None
+                self.get_logger().warning("capture longer than the gyro fit keeps; the board file will carry "
+                                          "no gyro correction (restart to capture anew)")
         while self._stamps and t - self._stamps[0] > self._hold_s:
             self._stamps.popleft(), self._accel.popleft(), self._gyro.popleft()
         self._count += 1
@@ -195,6 +210,9 @@ class SensorCalibrationNode(Node):
                       f"{self._max_tilt:g}°); lay the board flat and hold it again", "warning")
             return
         self._positions[face] = PositionStats.from_samples(face, accel, gyro)
+        if self._stream is not None:
+            n = len(self._stream[0])
+            self._windows.append((n - len(self._stamps), n))
         extra = "" if face == nxt else f" (asked for {nxt}; accepted {face} anyway)"
         self.get_logger().info(f"face {face} captured: tilt {tilt:.1f}°, |a| {np.linalg.norm(accel.mean(0)):.3f} "
                                f"m/s²{extra}")
@@ -218,11 +236,12 @@ class SensorCalibrationNode(Node):
             self._set("board id or ranges unknown (no bridge diagnostics seen): set -p board_id:=N "
                       "-p accel_range_g:=G -p gyro_range_dps:=D and restart", "error")
             return
+        gyro_fit = self._fit_gyro(fit)
         path = os.path.join(self._output_dir, f"board_{board}.yaml")
         try:
             write_board_file(path, fit, board_id=board, accel_range_g=ranges[0], gyro_range_dps=ranges[1],
                              firmware_version=self._effective("firmware_version") or "unknown",
-                             segment=self._segment, positions=list(self._positions.values()))
+                             segment=self._segment, positions=list(self._positions.values()), gyro_fit=gyro_fit)
         except (OSError, ValueError) as exc:
             self._state = "refused"
             self._set(f"cannot write {path}: {exc}", "error")
@@ -233,6 +252,21 @@ class SensorCalibrationNode(Node):
                   f"offset {np.round(fit.accel_offset_m_s2, 3).tolist()} m/s², gyro bias "
                   f"{np.round(fit.gyro_bias_rad_s, 4).tolist()} rad/s, |a| residual "
                   f"{r['accel_norm_rms_m_s2']:.4f} m/s² rms; written to {path}")
+
+    def _fit_gyro(self, fit):
+        """Gyro scale/cross-axis correction from the turns between the accepted faces (sets
+        ``fit.gyro_correction`` when it holds); returns the fit's summary for the board file."""
+        if self._stream is None or len(self._windows) < 2:
+            return {"used": False, "reason": "capture not kept"}
+        t, a, g = (np.asarray(x, dtype=float) for x in self._stream)
+        info = accept_gyro_correction(fit, t, a, g, self._windows)
+        if info["used"]:
+            self.get_logger().info(f"gyro scale/cross-axis correction from {info['turns']} turns: gravity direction "
+                                   f"residual {info['direction_residual_nominal_rms_deg']:.2f}° → "
+                                   f"{info['direction_residual_rms_deg']:.2f}° rms")
+        else:
+            self.get_logger().warning(f"no gyro correction: {info['reason']}")
+        return info
 
     def _on_restart(self, request, response):
         self._restart()

@@ -91,6 +91,8 @@ class SensorFit:
     gyro_bias_rad_s: np.ndarray
     method: str                          # 'min-max', 'least-squares-diagonal', 'least-squares-full'
     residuals: dict = field(default_factory=dict)
+    # K, g_cal = K @ (g_nominal - bias): identity unless fit_gyro_correction() was run.
+    gyro_correction: np.ndarray = field(default_factory=lambda: np.eye(3))
 
     @property
     def accel_scale(self) -> np.ndarray:
@@ -100,7 +102,7 @@ class SensorFit:
     def apply(self, accel_nominal, gyro_nominal):
         """Calibrated (accel, gyro) from nominal samples ``(..., 3)``."""
         accel = (np.asarray(accel_nominal, dtype=float) - self.accel_offset_m_s2) @ self.accel_correction.T
-        return accel, np.asarray(gyro_nominal, dtype=float) - self.gyro_bias_rad_s
+        return accel, (np.asarray(gyro_nominal, dtype=float) - self.gyro_bias_rad_s) @ self.gyro_correction.T
 
 
 def _check_positions(positions):
@@ -267,3 +269,89 @@ def positions_from_stream(accel, gyro, rate_hz: float, min_s: float = 2.0) -> li
         if face not in best or i1 - i0 > best[face][1] - best[face][0]:
             best[face] = (i0, i1)
     return [PositionStats.from_samples(f, accel[i0:i1], gyro[i0:i1], (i0, i1)) for f, (i0, i1) in best.items()]
+
+
+def _integrated_turn(dt, omega):
+    """Rotation (scipy, end relative to start, body frame) from body rates (M, 3) rad/s, midpoint steps."""
+    from scipy.spatial.transform import Rotation
+    steps = Rotation.from_rotvec(0.5 * (omega[1:] + omega[:-1]) * dt[:, None]).as_quat()
+    x, y, z, w = 0.0, 0.0, 0.0, 1.0
+    for bx, by, bz, bw in steps:
+        x, y, z, w = (w * bx + x * bw + y * bz - z * by, w * by - x * bz + y * bw + z * bx,
+                      w * bz + x * by - y * bx + z * bw, w * bw - x * bx - y * by - z * bz)
+    return Rotation.from_quat([x, y, z, w])
+
+
+def fit_gyro_correction(t, accel_cal, gyro_nominal, windows, prior_sd: float = 0.01,
+                        direction_sd_rad: float = np.radians(0.5), min_turns: int = 4) -> tuple:
+    """Gyro scale and cross-axis correction ``K`` (``g_cal = K·(g_nominal − bias)``) from the turns
+    between the still positions of a six-position recording (in-field calibration without a
+    turntable, after Fong et al. 2008 and Tedaldi et al. 2014).
+
+    ``t`` (N,) s of one continuous recording, ``accel_cal`` (N, 3) m/s² already calibrated
+    (:meth:`SensorFit.apply`), ``gyro_nominal`` (N, 3) rad/s nominal scale, ``windows``
+    [(i0, i1)] still positions. Between two consecutive positions the gyro, integrated with
+    the bias interpolated between the two still means, must turn the first position's
+    gravity direction into the second's. Five turns give ten such constraints for the nine
+    entries of ``K``: too few to fit freely (the accelerometer's direction errors, ~0.5°
+    per face from the placement, would be amplified), so the fit is the maximum a
+    posteriori estimate with the datasheet's spread as the prior (MPU-6050: scale ±3 %,
+    cross-axis ±2 %, i.e. ``prior_sd`` ≈ 1 % per entry) and ``direction_sd_rad`` per
+    gravity direction: the well-determined combinations are corrected, the others stay
+    near nominal. Returns ``(K, info)``; with fewer than ``min_turns`` usable turns
+    (data gaps, positions missing) ``K`` is the identity and ``info['used']`` False.
+    """
+    from scipy.optimize import least_squares
+    t = np.asarray(t, dtype=float)
+    accel_cal, gyro_nominal = np.asarray(accel_cal, float), np.asarray(gyro_nominal, float)
+    windows = sorted((int(a), int(b)) for a, b in windows)
+    dt_nom = float(np.median(np.diff(t)))
+    turns = []
+    for (a0, a1), (b0, b1) in zip(windows[:-1], windows[1:]):
+        i0, i1 = a1 - 1, b0 + 1
+        if i1 - i0 < 3 or np.any(np.diff(t[i0:i1]) > 1.5 * dt_nom):
+            continue                     # a gap: the turn cannot be integrated
+        ga, gb = accel_cal[a0:a1].mean(0), accel_cal[b0:b1].mean(0)
+        ba, bb = gyro_nominal[a0:a1].mean(0), gyro_nominal[b0:b1].mean(0)
+        u = (t[i0:i1] - t[i0]) / (t[i1 - 1] - t[i0])
+        w = gyro_nominal[i0:i1] - (1.0 - u)[:, None] * ba - u[:, None] * bb
+        turns.append((np.diff(t[i0:i1]), w, ga / np.linalg.norm(ga), gb / np.linalg.norm(gb)))
+    info = {"turns": len(turns), "used": len(turns) >= min_turns}
+    if not info["used"]:
+        return np.eye(3), info
+
+    def residuals(p):
+        k = np.eye(3) + p.reshape(3, 3)
+        out = [p / prior_sd]
+        for dt, w, ga, gb in turns:
+            out.append((_integrated_turn(dt, w @ k.T).inv().apply(ga) - gb) / direction_sd_rad)
+        return np.concatenate(out)
+
+    r0 = residuals(np.zeros(9))[9:]
+    sol = least_squares(residuals, np.zeros(9), method="lm")
+    k = np.eye(3) + sol.x.reshape(3, 3)
+    info["direction_residual_rms_deg"] = float(np.degrees(direction_sd_rad * np.sqrt(np.mean(sol.fun[9:] ** 2))))
+    info["direction_residual_nominal_rms_deg"] = float(np.degrees(direction_sd_rad * np.sqrt(np.mean(r0 ** 2))))
+    return k, info
+
+
+# A turn fit that leaves the gravity directions this far off (rms) did not explain the
+# turns (the board was knocked, or the capture has gaps): the correction is not used.
+MAX_GYRO_FIT_RESIDUAL_DEG = 2.0
+
+
+def accept_gyro_correction(fit: SensorFit, t, accel_nominal, gyro_nominal, windows,
+                           max_residual_deg: float = MAX_GYRO_FIT_RESIDUAL_DEG) -> dict:
+    """:func:`fit_gyro_correction` on one six-position capture (nominal-scale samples, the
+    still ``windows``) with its acceptance check; sets ``fit.gyro_correction`` only when it
+    holds. Returns the fit's summary (``used``, ``turns``, residuals, ``reason`` if unused),
+    as written to the board file."""
+    k, info = fit_gyro_correction(t, fit.apply(accel_nominal, gyro_nominal)[0], gyro_nominal, windows)
+    if info["used"] and info["direction_residual_rms_deg"] > max_residual_deg:
+        info.update(used=False, reason=f"turns not explained ({info['direction_residual_rms_deg']:.2f}° rms > "
+                                       f"{max_residual_deg}°): handled with gaps or knocks")
+    elif not info["used"]:
+        info["reason"] = f"{info['turns']} usable turns between the faces"
+    if info["used"]:
+        fit.gyro_correction = k
+    return info

@@ -9,11 +9,14 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu
 from std_msgs.msg import String
 
+from calibration.board_file import read_board_file
 from calibration.sensor_calibration_node import SensorCalibrationNode
-from calibration.sensor_model import FACES, GRAVITY_M_S2, face_vector
+from calibration.sensor_model import (FACES, GRAVITY_M_S2, face_vector, fit_gyro_correction, fit_six_position,
+                                      positions_from_stream)
 from imu_driver.ros_common import CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, ns_to_stamp
 from imu_driver.rotations import Rotation
 from imu_driver.sensor_calibration import load_sensor_calibration
+from imu_driver.simulation import Mpu6050Model
 from imu_driver.testing import ros_graph, spin_until
 
 RATE = 100.0
@@ -88,6 +91,27 @@ def test_guided_capture_writes_board_file(ros, tmp_path):
     np.testing.assert_allclose(cal.gyro_bias_radps, BIAS, atol=1e-3)
     assert any("z_up" in s["message"] and s["next_face"] == "z_up" for s in statuses)   # it guided
     assert statuses[-1]["file"].endswith("board_2.yaml")
+    # The "handling" here is noise, not turns: no gyro correction, and the file says why.
+    _, extra = read_board_file(str(tmp_path / "board_2.yaml"))
+    assert "gyro_correction" not in extra and extra["gyro_correction_fit"]["used"] is False
+    assert "not explained" in extra["gyro_correction_fit"]["reason"]
+
+
+def test_gyro_correction_from_the_turns_between_faces(ros, tmp_path):
+    """A simulated board turned by hand between its faces: the node keeps the capture and
+    writes the gyro scale/cross-axis correction the core fits on the same samples."""
+    model = Mpu6050Model(accel_range_g=8, gyro_range_dps=1000, seed=3)
+    rec = model.simulate_six_position(seed=3, segment="thigh_r", seconds_per_face=3.5, handling_s=2.0)
+    accel, gyro = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
+    node, statuses = _run(ros, tmp_path, accel, gyro)
+    assert node.state == "done", statuses[-1]
+    _, extra = read_board_file(str(tmp_path / "board_2.yaml"))
+    assert extra["gyro_correction_fit"]["used"] is True and extra["gyro_correction_fit"]["turns"] == 5
+    positions = positions_from_stream(accel, gyro, RATE, min_s=3.0)
+    fit = fit_six_position(positions, g=GRAVITY_M_S2)
+    k, _ = fit_gyro_correction(rec.t, fit.apply(accel, gyro)[0], gyro, [p.window for p in positions])
+    np.testing.assert_allclose(extra["gyro_correction"], k, atol=3e-3)
+    assert not np.allclose(k, np.eye(3), atol=1e-3)
 
 
 def test_badly_held_position_rejected_then_redone(ros, tmp_path):
