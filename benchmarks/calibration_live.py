@@ -23,7 +23,7 @@ import tempfile
 import time
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for pkg in ("imu_driver", "calibration"):
+for pkg in ("imu_driver", "calibration", "validation"):
     sys.path.insert(0, os.path.join(REPO, "src", pkg))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
@@ -35,15 +35,13 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
-from calibration.board_file import write_board_file  # noqa: E402
 from calibration.calibration_node import CalibrationNode  # noqa: E402
-from calibration.sensor_model import fit_six_position, positions_from_stream  # noqa: E402
 from imu_driver.can_bridge_node import CanBridgeNode  # noqa: E402
-from imu_driver.firmware import mpu6050 as fw_mpu  # noqa: E402
 from imu_driver.pyboard_sim_node import PyboardSimNode  # noqa: E402
 from imu_driver.ros_common import CALIBRATION_QOS, quaternion_msg_to_rotation  # noqa: E402
 from imu_driver.rotations import inclination_heading_error_deg  # noqa: E402
-from imu_driver.simulation import Mpu6050Model, draw_subject  # noqa: E402
+from imu_driver.simulation import draw_subject  # noqa: E402
+from validation.demo import calibrate_simulated_boards  # noqa: E402
 
 
 def main():
@@ -55,16 +53,9 @@ def main():
     segs = args.segments.split(",")
     boards = {s: i + 1 for i, s in enumerate(segs)}
     tmp = tempfile.mkdtemp(prefix="marcha-boards-")
-    model = Mpu6050Model(accel_range_g=8, gyro_range_dps=1000, dlpf_cfg=fw_mpu.dlpf_for_rate(100), sync=True,
-                         seed=args.seed)
-    files = {}
-    for s in segs:
-        rec = model.simulate_six_position(seed=args.seed, segment=s)
-        a, g = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
-        positions = positions_from_stream(a, g, rec.rate_hz)
-        fit = fit_six_position(positions, g=9.81)
-        files[s] = os.path.join(tmp, f"board_{boards[s]}.yaml")
-        write_board_file(files[s], fit, boards[s], 8, 1000, firmware_version="sim", segment=s, positions=positions)
+    # The lab's once-per-board step (six positions, gyro correction from the turns), as the demo does it.
+    calibrate_simulated_boards(tmp, segs, boards, args.seed, 100.0)
+    files = {s: os.path.join(tmp, f"board_{boards[s]}.yaml") for s in segs}
 
     ctx = Context()
     rclpy.init(context=ctx)
