@@ -34,6 +34,12 @@ LINEAR_ACCELERATION = slice(25, 28)    # m/s²
 LINEAR_ACCELERATION_COVARIANCE = slice(28, 37)
 
 
+def values_offset(frame_id_len: int) -> int:
+    """Byte offset of the 37 float64 in a serialized Imu whose CDR string length field (NUL
+    included) is ``frame_id_len``: the header, then padding to 8 from the CDR origin."""
+    return 4 + ((12 + frame_id_len + 7) & ~7)
+
+
 def decode_imu(data: bytes):
     """``(sec, nanosec, frame_id_bytes, values)`` from a serialized ``sensor_msgs/Imu``, or
     ``None`` if the bytes are not little-endian XCDR1 or are inconsistent.
@@ -46,12 +52,11 @@ def decode_imu(data: bytes):
     sec, nanosec, n = _HEAD.unpack_from(data, 4)
     if n == 0:
         return None                      # a CDR string always carries its NUL
-    end_str = 12 + n
-    start = (end_str + 7) & ~7
-    if len(data) < 4 + start + 8 * _N_DOUBLES:
+    start = values_offset(n)
+    if len(data) < start + 8 * _N_DOUBLES:
         return None
-    frame_id = bytes(data[4 + 12:4 + end_str - 1])
-    return sec, nanosec, frame_id, _DOUBLES.unpack_from(data, 4 + start)
+    frame_id = bytes(data[4 + 12:4 + 12 + n - 1])
+    return sec, nanosec, frame_id, _DOUBLES.unpack_from(data, start)
 
 
 def imu_fields(msg):
