@@ -113,6 +113,11 @@ def build_schedule(args):
         ("recorder SIGKILL, restarted into a new bag, old bag repaired", None, 0.0,
          lambda c: c.kill_recorder(), lambda c: c.restart_recorder()),
     ]
+    if args.only:
+        keys = [k.strip().lower() for k in args.only.split(",") if k.strip()]
+        sched = [f for f in sched if any(k in f[0].lower() for k in keys)]
+        if not sched:
+            raise SystemExit(f"--only {args.only!r} matches no fault")
     return sched
 
 
@@ -330,8 +335,8 @@ def analyse(run: Run, ctl: gh.ControllerLog):
             if r["t"] < t0:
                 prev_level[r["d"]] = (r["l"], r["m"])
                 continue
-            if r["t"] > t_hi + 5.0:
-                break
+            if r["t"] > min(t_hi + 5.0, t_next):
+                break       # the next fault's reports are not about this one
             if r["l"] < 1:
                 continue
             pl, pm = prev_level.get(r["d"], (0, ""))
@@ -364,6 +369,13 @@ def analyse(run: Run, ctl: gh.ControllerLog):
         })
     total = {"stale": int(stale.sum()), "off_grid": int(off_grid.sum()), "dup": int(dup.sum()),
              "msgs": len(k)}
+    if run.args.out:
+        # Per message, for a look at any row afterwards (numpy .npz next to the table).
+        np.savez_compressed(os.path.join(run.workdir, "messages.npz"), arrival=ctl.arrival, stamp_ns=ctl.stamp_ns,
+                            position=ctl.position, err_deg=err, stamp_err_s=stamp_err, stale=stale,
+                            names=np.array(names), clock_pieces=np.array(rig.clock_pieces, dtype=float),
+                            events=np.array([[e["t_inject"], e["t_end"]] for e in run.events], dtype=float),
+                            event_names=np.array([e["name"] for e in run.events]))
     fus_ev = [ev for ev in run.events if ev["name"].startswith("fusion")]
     if fus_ev:
         t_kill = fus_ev[0]["t_inject"]
@@ -447,6 +459,8 @@ def main() -> int:
     ap.add_argument("--rig-nice", type=int, default=gh.RIG_NICE,
                     help="niceness of the simulated rig's process (default -10 when allowed; 0: leave it)")
     ap.add_argument("--out", default="", help="keep logs, bags and the table here (default: a temp dir, removed)")
+    ap.add_argument("--only", default="", help="comma list of words: run only the faults whose name contains one "
+                                               "(e.g. 'bus-off,clock'; default: all)")
     args = ap.parse_args()
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     workdir = os.path.abspath(args.out) if args.out else tempfile.mkdtemp(prefix="fault_suite_")

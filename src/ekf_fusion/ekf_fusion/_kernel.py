@@ -26,6 +26,7 @@ OUT_OF_ORDER = 3
 GAP = 4
 GYRO_SATURATED = 5
 ACCEL_SATURATED = 6
+REACQUIRING = 7      # after a gap: the tilt is being re-measured, the covariance says how unknown it is
 
 # --- parameter buffer --------------------------------------------------------------------
 P_GYRO_ND2 = 0        # (rad/s)²/Hz
@@ -55,7 +56,11 @@ P_HEADING_CAP = 23    # rad²
 P_SCALE_CORR = 24     # s: correlation time of the rate-proportional gyro error (0: white per sample)
 P_LEAK = 25           # share of the linear acceleration that passes the low-pass
 P_INIT_MAX_RATE = 26  # rad/s: bound on the raw rate while waiting for the initial rest
-PARAM_SIZE = 27
+P_REACQ_CORR = 27     # s: the error of a T-second mean of the linear acceleration is ~ its std · this / T
+P_REACQ_TILT = 28     # rad: re-acquisition ends once the mean's tilt error is below this
+P_REACQ_MIN = 29      # s: shortest re-acquisition
+P_REACQ_MAX = 30      # s: longest re-acquisition (then it ends with the error it has)
+PARAM_SIZE = 31
 
 # --- state buffer ------------------------------------------------------------------------
 S_Q = 0          # 4
@@ -84,12 +89,25 @@ W_RP = 165   # R P_θθ, 3 × 3
 W_TP = 174   # T P[:3], 3 × 6
 S_HF_POWER = 192  # smoothed |a_raw − a_lowpassed|² (m/s²)²: how much linear acceleration there is
 S_REST_CENTRE = 193  # 3: gyro reading (rad/s) the running rest's rate bound is centred on
-STATE_SIZE = 196
+# Re-acquisition after a gap: flag, samples, seconds, q_frame_sensor (4, the sensor in a frame
+# fixed at the gap's end, propagated by the gyro), sum of the specific force in that frame (3,
+# m/s²), sum of its squared norm ((m/s²)²).
+S_REACQ = 196
+S_REACQ_N = 197
+S_REACQ_T = 198
+S_REACQ_Q = 199
+S_REACQ_SUM = 203
+S_REACQ_SQ = 206
+S_RATE_POWER = 207   # smoothed |ω|² (rad/s)² over ~1 s: how fast the segment moved before a gap
+S_REACQ_PRIOR = 208  # linear-acceleration power (m/s²)² before the gap (S_HF_POWER then)
+STATE_SIZE = 209
 COUNT_NAMES = ("samples", "non_finite", "out_of_order", "gap", "gyro_saturated", "accel_saturated", "rest")
 
 _DEG = math.pi / 180.0
 _MIN_DT_S = 1e-6            # closer stamps are duplicates, not a 1 MHz rate
 _GAP_TILT_VAR = (30.0 * _DEG) ** 2
+_GAP_MAX_VAR = (90.0 * _DEG) ** 2   # a tilt error beyond 90° is no longer "an error about the estimate"
+_RATE_POWER_TAU_S = 1.0
 _INIT_BIAS_FLOOR_VAR = (0.05 * _DEG) ** 2
 _REST_EXTRA_VAR = (0.01 * _DEG) ** 2
 _NO_REST_TILT_VAR = (30.0 * _DEG) ** 2
@@ -294,7 +312,9 @@ def predict(s, p, dt, gx, gy, gz, gyro_sat):
             v = s[W_RB + 3 * i + j] - dt * s[o + 6 * (3 + i) + 3 + j]
             s[o + 6 * i + 3 + j] = v
             s[o + 6 * (3 + j) + i] = v
-    rate = math.sqrt(wx * wx + wy * wy + wz * wz)
+    rate2 = wx * wx + wy * wy + wz * wz
+    rate = math.sqrt(rate2)
+    s[S_RATE_POWER] += min(dt / _RATE_POWER_TAU_S, 1.0) * (rate2 - s[S_RATE_POWER])
     if p[P_SCALE_CORR] > 0.0:
         # A scale/cross-axis error s makes the attitude error grow like s·|ω| for as long as the
         # error stays correlated (tau): variance rate (s·|ω|)²·tau, independent of the sample rate.
@@ -311,11 +331,130 @@ def predict(s, p, dt, gx, gy, gz, gyro_sat):
 
 
 def inflate_after_gap(s, p, dt):
-    """Unknown motion during a gap: the tilt must be re-learned from the accelerometer."""
+    """Unknown motion during a gap of ``dt`` s: the segment kept turning at about the rate it
+    had before (``S_RATE_POWER``), so the attitude error grows by (|ω|·dt)² (at least 30°,
+    at most 90° per axis); the tilt must be re-measured (:func:`reacquire_start`)."""
     o = S_P
+    var = min(_GAP_TILT_VAR + s[S_RATE_POWER] * dt * dt, _GAP_MAX_VAR)
     for i in range(3):
-        s[o + 7 * i] += _GAP_TILT_VAR
+        s[o + 7 * i] += var
         s[o + 7 * (3 + i)] += p[P_BIAS_RW2] * dt
+
+
+def reacquire_start(s):
+    """Begin (or restart) re-measuring the tilt: the accelerometer is averaged in a frame the
+    gyro carries along (fixed at this sample), where gravity is constant and the linear
+    acceleration of gait averages out; the state is not corrected meanwhile."""
+    s[S_REACQ] = 1.0
+    s[S_REACQ_PRIOR] = s[S_HF_POWER]
+    s[S_REACQ_N] = 0.0
+    s[S_REACQ_T] = 0.0
+    s[S_REACQ_Q] = 1.0
+    for i in range(1, 4):
+        s[S_REACQ_Q + i] = 0.0
+    for i in range(4):
+        s[S_REACQ_SUM + i] = 0.0  # the three sums and the sum of squares
+
+
+def reacquire_step(s, p, dt, wx, wy, wz, ax, ay, az):
+    """Carry the frame by the bias-corrected rate ω (rad/s) over ``dt`` s, add the specific
+    force a (m/s², sensor frame) seen in it; True once the mean is good enough (or the time
+    is up): then :func:`reacquire_finish`."""
+    if dt > 0.0:
+        qw, qx, qy, qz = qnormalise(*qmul(s[S_REACQ_Q], s[S_REACQ_Q + 1], s[S_REACQ_Q + 2], s[S_REACQ_Q + 3],
+                                          *qrotvec(wx * dt, wy * dt, wz * dt)))
+        s[S_REACQ_Q] = qw
+        s[S_REACQ_Q + 1] = qx
+        s[S_REACQ_Q + 2] = qy
+        s[S_REACQ_Q + 3] = qz
+        s[S_REACQ_T] += dt
+    r0, r1, r2, r3, r4, r5, r6, r7, r8 = qmatrix(s[S_REACQ_Q], s[S_REACQ_Q + 1], s[S_REACQ_Q + 2], s[S_REACQ_Q + 3])
+    fx = r0 * ax + r1 * ay + r2 * az
+    fy = r3 * ax + r4 * ay + r5 * az
+    fz = r6 * ax + r7 * ay + r8 * az
+    s[S_REACQ_N] += 1.0
+    s[S_REACQ_SUM] += fx
+    s[S_REACQ_SUM + 1] += fy
+    s[S_REACQ_SUM + 2] += fz
+    s[S_REACQ_SQ] += fx * fx + fy * fy + fz * fz
+    t = s[S_REACQ_T]
+    if t < p[P_REACQ_MIN]:
+        return False
+    return t >= p[P_REACQ_MAX] or reacquire_tilt_var(s, p) <= p[P_REACQ_TILT] * p[P_REACQ_TILT]
+
+
+def reacquire_tilt_var(s, p):
+    """Variance (rad²) of the tilt the mean specific force gives: the mean of a linear
+    acceleration of std σ over T s is off by ~σ·min(1, τ/T) (τ = ``P_REACQ_CORR``: a
+    gait-periodic acceleration averages out over a stride, not within a fraction of it),
+    plus the white noise over the samples; over g. σ² is the larger of the spread seen
+    since the gap and the power before it (a short window has not seen the motion vary)."""
+    n = s[S_REACQ_N]
+    mx, my, mz = s[S_REACQ_SUM] / n, s[S_REACQ_SUM + 1] / n, s[S_REACQ_SUM + 2] / n
+    m2 = mx * mx + my * my + mz * mz
+    t = max(s[S_REACQ_T], 1e-3)
+    f = min(1.0, p[P_REACQ_CORR] / t)
+    # Over a window shorter than τ a smooth motion has varied ~T/τ of its range: the spread
+    # seen so far is scaled up by τ/T (at rest it stays the noise, so rest ends at once).
+    g = max(1.0, p[P_REACQ_CORR] / t)
+    spread2 = max(max(s[S_REACQ_SQ] / n - m2, 0.0) * g * g, s[S_REACQ_PRIOR])
+    rate = n / t
+    err2 = spread2 * f * f + p[P_ACCEL_ND2] * 0.5 * rate / n
+    return err2 / max(m2, 1e-6)
+
+
+def reacquire_finish(s, p, rate_hz):
+    """Turn the state's tilt onto the measured gravity (the smallest rotation: the heading is
+    kept), with the mean's error as tilt covariance; the heading keeps its inflated variance.
+    The low-pass restarts on gravity, its power estimate on the spread measured meanwhile."""
+    n = s[S_REACQ_N]
+    tilt_var = reacquire_tilt_var(s, p)
+    mx, my, mz = s[S_REACQ_SUM] / n, s[S_REACQ_SUM + 1] / n, s[S_REACQ_SUM + 2] / n
+    m2 = mx * mx + my * my + mz * mz
+    spread2 = max(s[S_REACQ_SQ] / n - m2, 0.0)
+    s[S_REACQ] = 0.0
+    m = math.sqrt(m2)
+    if m < 1e-6:
+        return
+    # gravity (up) in the current sensor frame: R(q_frame_sensor)ᵀ m / |m|
+    r0, r1, r2, r3, r4, r5, r6, r7, r8 = qmatrix(s[S_REACQ_Q], s[S_REACQ_Q + 1], s[S_REACQ_Q + 2], s[S_REACQ_Q + 3])
+    ux = (r0 * mx + r3 * my + r6 * mz) / m
+    uy = (r1 * mx + r4 * my + r7 * mz) / m
+    uz = (r2 * mx + r5 * my + r8 * mz) / m
+    hx, hy, hz = up_in_sensor(s)
+    # q ← q ⊗ δ with δ the smallest rotation taking u onto h: then R(q)ᵀ e_z = u.
+    cx, cy, cz = uy * hz - uz * hy, uz * hx - ux * hz, ux * hy - uy * hx
+    sn = math.sqrt(cx * cx + cy * cy + cz * cz)
+    angle = math.atan2(sn, ux * hx + uy * hy + uz * hz)
+    if sn > 1e-12:
+        f = angle / sn
+        qw, qx, qy, qz = qnormalise(*qmul(s[S_Q], s[S_Q + 1], s[S_Q + 2], s[S_Q + 3], *qrotvec(cx * f, cy * f, cz * f)))
+        s[S_Q] = qw
+        s[S_Q + 1] = qx
+        s[S_Q + 2] = qy
+        s[S_Q + 3] = qz
+    o = S_P
+    # P_θθ = tilt_var (I − u uᵀ) + V_h u uᵀ (V_h: the heading variance it had); no correlation
+    # with the bias any more (the tilt was measured, not propagated).
+    vh = 0.0
+    for i in range(3):
+        ui = ux if i == 0 else uy if i == 1 else uz
+        for j in range(3):
+            uj = ux if j == 0 else uy if j == 1 else uz
+            vh += ui * s[o + 6 * i + j] * uj
+    for i in range(3):
+        ui = ux if i == 0 else uy if i == 1 else uz
+        for j in range(3):
+            uj = ux if j == 0 else uy if j == 1 else uz
+            s[o + 6 * i + j] = (tilt_var if i == j else 0.0) + (vh - tilt_var) * ui * uj
+        for j in range(3, 6):
+            s[o + 6 * i + j] = 0.0
+            s[o + 6 * j + i] = 0.0
+    g = p[P_GRAVITY]
+    if p[P_TAU] > 0.0:
+        lpf_reset(s, p, g * ux, g * uy, g * uz, rate_hz)
+    s[S_LPF_FRESH] = 0.0
+    s[S_HF_POWER] = spread2
 
 
 def accel_variance(s, p, gx, gy, gz, ax, ay, az, rate_hz):
@@ -576,6 +715,10 @@ def initialise(s, p, t, dt, gx, gy, gz, ax, ay, az, saturated):
         s[S_P + 7 * (3 + i)] = bias_var
     s[S_INIT] = 1.0
     s[S_INIT_AT_REST] = 1.0 if still else 0.0
+    if not still:
+        # No rest within the timeout: one sample's accelerometer is not the tilt while the
+        # body moves; measure it as after a gap (the covariance says it is unknown meanwhile).
+        reacquire_start(s)
 
 
 def step(s, p, t, gx, gy, gz, ax, ay, az):
@@ -610,11 +753,28 @@ def step(s, p, t, gx, gy, gz, ax, ay, az):
         s[c + 3] += 1.0
         status = GAP
         inflate_after_gap(s, p, dt)
+        reacquire_start(s)
     else:
         predict(s, p, dt, gx, gy, gz, gyro_sat)
     if gyro_sat:
         s[c + 4] += 1.0
         status = GYRO_SATURATED
+    if s[S_REACQ] != 0.0:
+        if status == OK:
+            status = REACQUIRING
+        if gyro_sat:
+            reacquire_start(s)   # the frame lost track of the rotation: start the mean again
+        elif accel_sat:
+            s[c + 5] += 1.0
+            status = ACCEL_SATURATED
+        elif reacquire_step(s, p, 0.0 if gap else dt, gx - s[S_B], gy - s[S_B + 1], gz - s[S_B + 2], ax, ay, az):
+            reacquire_finish(s, p, s[S_RATE] if s[S_RATE] > 0.0 else 100.0)
+        rest_reset(s, S_REST)
+        s[S_AT_REST] = 0.0
+        s[S_TRUST] = 0.0
+        condition_covariance(s, p)
+        s[S_STATUS] = status
+        return status
     at_rest = False
     if not (gap or gyro_sat or accel_sat):
         at_rest = rest_update(s, S_REST, dt, gx, gy, gz, ax, ay, az, p[P_REST_GD], p[P_REST_AD],
@@ -702,6 +862,7 @@ def run_batch(s, p, t, gyro, accel, q_out, b_out, cov_out, status_out, valid_out
 # compiled versions there).
 JIT_FUNCTIONS = ("qmul", "qrotvec", "qnormalise", "qmatrix", "up_in_sensor", "reset_state", "rest_reset",
                  "rest_update", "lpf_design", "lpf_reset", "lpf_step", "predict", "inflate_after_gap",
+                 "reacquire_start", "reacquire_step", "reacquire_tilt_var", "reacquire_finish",
                  "accel_variance", "solve3_rows", "project_heading", "apply_update", "correct_accel",
                  "correct_rest", "condition_covariance", "track_rate", "initialise", "step", "step_values",
                  "attitude_covariance_world", "rotated_attitude_covariance", "run_batch")

@@ -285,6 +285,8 @@ class EkfNode(Node):
         if not self.ekf.initialised:
             return DiagnosticsPublisher.WARN, "waiting for the sensor to rest to initialise", values
         problems = [f"{n} {k.replace('_', ' ')}" for k, n in new_rejects.items() if n]
+        if self.ekf.status == SampleStatus.REACQUIRING:
+            problems.append("re-measuring the tilt after a gap (imu/data carries the large covariance)")
         if self.frame.reference_flagged:
             problems.append(f"heading: {self.frame.lookup}")
         if not self.ekf.initialised_at_rest:

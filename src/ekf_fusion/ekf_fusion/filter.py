@@ -29,7 +29,12 @@ where the data demands it:
   pseudo-measurement ``z = ω_meas, h = b`` makes all three bias axes observable.
 * **Bad input** never reaches the state: NaN/inf samples and out-of-order or repeated
   stamps are rejected (counted); a gap longer than ``max_dt_s`` is not integrated
-  (the motion during it is unknown) but inflates the attitude covariance; a saturated
+  (the motion during it is unknown) but inflates the attitude covariance by the motion the
+  segment had (|ω|·gap, 30-90°) and starts a *re-acquisition*: the accelerometer is averaged
+  in a gyro-carried frame until that mean gives the tilt to ``reacquire_tilt_std`` (its error
+  ~ spread·τ/T), then the tilt is set onto it with that variance (status ``reacquiring``
+  meanwhile, the covariance large: what is unknown is said, the consumer's threshold turns
+  the angles NaN, and they come back by themselves); a saturated
   gyro axis inflates the process noise, a saturated accelerometer skips the correction.
 
 Units: time s, angular rate rad/s, acceleration m/s² (the measurement is converted to g
@@ -185,13 +190,30 @@ class EkfParameters:
     bias_clip: float = 3.0 * _DEG                       # rad/s: |bias − bias at the initial rest| bound
     rest_bias_update: bool = True
     init_duration_s: float = 0.5                        # s of rest averaged for the start
-    init_timeout_s: float = 5.0                         # s: start anyway (flagged) after this
+    # s: start anyway (flagged) after this, tilt re-measured as after a gap (so a filter
+    # restarted while the subject walks is honest at once; it was 5 s when such a start
+    # took one accelerometer sample for the tilt)
+    init_timeout_s: float = 2.0
     # Timing and input validation.
     max_dt_s: float = 0.1                               # s: longer steps are gaps, not integrated
     gyro_range: float = 1000.0 * _DEG                   # rad/s full scale (0: unknown)
     accel_range: float = 8.0 * _G0                      # m/s² full scale (0: unknown)
     saturation_fraction: float = 0.995                  # |value| ≥ this × range is saturated
     heading_variance_cap: float = math.pi ** 2          # rad²: unobservable heading, bounded
+    # Re-acquisition after a gap (the motion during it was not measured): the tilt is
+    # re-measured as the mean specific force in a gyro-carried frame, where gravity is
+    # constant and gait's linear acceleration averages out; its error is ~ spread · τ / T for
+    # T s of averaging, τ ≈ a third of a stride (the error of a periodic signal's mean over
+    # T is at most A·T_s/(π·T), amplitude A, period T_s ≈ 1.1 s).
+    # Ends once the mean is good to ``reacquire_tilt_std`` (at rest: at once), else after
+    # ``reacquire_max_s`` with the error it has, which the normal corrections then shrink.
+    # Measured (benchmarks/ekf_gap_recovery.py, 8 simulated subjects x 6 gaps of 2 s while
+    # walking): sagittal angles valid again 2.3-2.5 s after a gap, none > 10° off (max 8.2°);
+    # with 1.5 s: 9 values > 10° off.
+    reacquire_correlation_s: float = 0.4                # s (τ)
+    reacquire_tilt_std: float = 4.0 * _DEG              # rad
+    reacquire_min_s: float = 0.1                        # s
+    reacquire_max_s: float = 2.5                        # s
 
     def __post_init__(self):
         for f in fields(self):
@@ -252,6 +274,11 @@ _FILTER_PARAMETER_TABLE = {
     "max_dt_s": ("a step longer than this is a gap (not integrated), s", 1e-4, 10.0),
     "gyro_range": ("gyro full scale, rad/s (0 = unknown, no saturation check)", 0.0, 100.0),
     "accel_range": ("accelerometer full scale, m/s² (0 = unknown)", 0.0, 2000.0),
+    "reacquire_correlation_s": ("after a gap: the tilt re-measured over T s is off by ~ linear-acceleration "
+                                "spread x this / T, s", 0.0, 10.0),
+    "reacquire_tilt_std": ("after a gap: re-measure the tilt until its error is below this, rad", 1e-4, 1.0),
+    "reacquire_min_s": ("after a gap: re-measure the tilt for at least this long, s", 0.0, 10.0),
+    "reacquire_max_s": ("after a gap: re-measure the tilt for at most this long, s", 0.01, 60.0),
 }
 FILTER_PARAMETERS = {name: FilterParameter(name, description, lo, hi)
                      for name, (description, lo, hi) in _FILTER_PARAMETER_TABLE.items()}
@@ -268,7 +295,8 @@ class SampleStatus:
     GAP = "gap"
     GYRO_SATURATED = "gyro_saturated"
     ACCEL_SATURATED = "accel_saturated"
-    NAMES = (OK, INITIALISING, NON_FINITE, OUT_OF_ORDER, GAP, GYRO_SATURATED, ACCEL_SATURATED)
+    REACQUIRING = "reacquiring"   # after a gap, the tilt being re-measured (covariance large, honest)
+    NAMES = (OK, INITIALISING, NON_FINITE, OUT_OF_ORDER, GAP, GYRO_SATURATED, ACCEL_SATURATED, REACQUIRING)
     CODES = {name: code for code, name in enumerate(NAMES)}
 
 
@@ -303,6 +331,10 @@ def pack_parameters(p: EkfParameters) -> list:
     v[k.P_HEADING_CAP] = p.heading_variance_cap
     v[k.P_SCALE_CORR] = p.gyro_scale_correlation_s
     v[k.P_LEAK] = p.lowpass_leak
+    v[k.P_REACQ_CORR] = p.reacquire_correlation_s
+    v[k.P_REACQ_TILT] = p.reacquire_tilt_std
+    v[k.P_REACQ_MIN] = p.reacquire_min_s
+    v[k.P_REACQ_MAX] = max(p.reacquire_max_s, p.reacquire_min_s)
     return v
 
 
@@ -464,6 +496,7 @@ class OrientationEkf:
         self._s[k.S_INIT] = 1.0
         self._s[k.S_INIT_AT_REST] = 1.0 if at_rest else 0.0
         self._s[k.S_LPF_FRESH] = 1.0
+        self._s[k.S_REACQ] = 0.0
         for i in range(8):
             self._s[k.S_REST + i] = 0.0
         for i in range(3):

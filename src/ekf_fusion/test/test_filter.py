@@ -198,7 +198,7 @@ def test_uncalibrated_turn_on_bias_still_initialises_from_rest():
     ekf = OrientationEkf(EkfParameters())
     statuses = [ekf.update(ti, g, a) is not None and ekf.status for ti, g, a in zip(t, gyro, accel)]
     first = next(i for i, s in enumerate(statuses) if s != "initialising")
-    assert t[first] < 1.0, t[first]  # from rest after init_duration_s, not after init_timeout_s (5 s)
+    assert t[first] < 1.0, t[first]  # from rest after init_duration_s, not after init_timeout_s (2 s)
     incl, _ = inclination_heading_error_deg(rotation_from_wxyz(ekf.q), tilt)
     assert incl < 0.5, incl
     assert ekf.counts["rest"] > 500, ekf.counts

@@ -60,6 +60,8 @@ def test_batch_is_the_per_sample_update_exactly(kernel):
     for name in ("non_finite", "out_of_order", "gap", "gyro_saturated", "accel_saturated", "rest"):
         assert res.counts[name] >= 1, name
     assert res.counts["non_finite"] == 2 and res.counts["out_of_order"] == 2
+    # the gap was followed by a re-acquisition of the tilt (covered by both kernels' agreement)
+    assert np.any(res.status == SampleStatus.CODES[SampleStatus.REACQUIRING])
     # NaN until initialised, never after; a rejected sample repeats the previous estimate.
     first = int(np.argmax(res.valid))
     assert np.all(np.isnan(res.q[:first])) and np.all(np.isfinite(res.q[first:]))

@@ -59,8 +59,13 @@ class SampleClock:
     Frames reach the host late by a positive, jittery latency, so the line is fit
     through the *lower envelope* of the receive times: the earliest receive time of
     each window of ``window_s`` (SYNC frames are the earliest of a sample), the last
-    ``history_windows`` minima, least squares with a prior on the crystal error
-    (``drift_prior_ppm``, see :meth:`_fit`). Windows are aligned on the counter
+    ``history_windows`` minima, least squares weighted by ``exp(-age / fit_memory_s)``
+    with a prior on the crystal error (``drift_prior_ppm``, see :meth:`_fit`), the line's
+    offset on the envelope of the last ``anchor_s``: a crystal whose period changes (by
+    temperature; +500 ppm at once in the fault suite) is followed within ~5 s, stamps
+    within ~0.8 ms of the sample instants meanwhile (a 20 s unweighted fit: 3 ms). A
+    period more than ``plausible_drift_ppm`` off is tracked and :meth:`drift_problem`
+    says so. Windows are aligned on the counter
     (window ``k // n``), not on the first frame a bridge heard, so every bridge fed the
     same frame timestamps (socketcan kernel stamps) computes the same line, whenever it
     started. Output stamps follow the fit like a PLL: each sample removes ``slew_gain``
@@ -82,7 +87,8 @@ class SampleClock:
     def __init__(self, nominal_period_s: float, window_s: float = 0.5, history_windows: int = 40,
                  max_slew_s: float = 50e-6, slew_gain: float = 0.02, step_threshold_s: float = 0.05,
                  acquire_slew_s: float = 500e-6, acquire_gain: float = 0.2, step_windows: int = 3,
-                 step_after_s: float = 1.0, drift_prior_ppm: float = 100.0):
+                 step_after_s: float = 1.0, drift_prior_ppm: float = 1000.0, fit_memory_s: float = 2.0,
+                 anchor_s: float = 1.0, plausible_drift_ppm: float = 1000.0):
         self.nominal_period_s = nominal_period_s
         self.window_s = window_s
         self.history_windows = history_windows
@@ -93,6 +99,9 @@ class SampleClock:
         self.step_windows = step_windows
         self.step_after_s = step_after_s
         self.drift_prior_ppm = drift_prior_ppm
+        self.fit_memory_s = fit_memory_s
+        self.anchor_s = anchor_s
+        self.plausible_drift_ppm = plausible_drift_ppm
         self.step_threshold_s = step_threshold_s
         self.steps = 0
         self.reset()
@@ -132,6 +141,21 @@ class SampleClock:
     @property
     def period_s(self) -> float:
         return self._p
+
+    @property
+    def drift_ppm(self) -> float:
+        """The fitted crystal error, ppm of the nominal period (+: the board's clock is slow)."""
+        return (self._p / self.nominal_period_s - 1.0) * 1e6
+
+    def drift_problem(self) -> str:
+        """'' while the fitted period is one a crystal can have (within ``plausible_drift_ppm``
+        of nominal: tolerance plus temperature), else what is wrong, for diagnostics. The
+        stamps still follow the fit up to 1 %."""
+        ppm = self.drift_ppm
+        if abs(ppm) <= self.plausible_drift_ppm:
+            return ""
+        return (f"sample clock runs {ppm:+.0f} ppm off the nominal {1.0 / self.nominal_period_s:g} Hz: beyond a "
+                f"crystal's ±{self.plausible_drift_ppm:.0f} ppm (wrong rate setting or a faulty main board?)")
 
     def observe(self, k: int, rx_time_s: float) -> None:
         """A frame of sample ``k`` was received at ``rx_time_s`` (host clock, s)."""
@@ -183,9 +207,9 @@ class SampleClock:
         self._fit()
 
     def _fit(self) -> None:
-        """Slope: least squares of the window minima with a Gaussian prior of
+        """Slope: weighted least squares of the window minima with a Gaussian prior of
         ``drift_prior_ppm`` around the nominal period (a few noisy minima over a short
-        baseline would otherwise give slopes of ±500 ppm, i.e. ms of error a few seconds
+        baseline would otherwise give wild slopes, i.e. ms of error a few seconds
         later: the cross-board skew of separately fitted clocks), scaled by the minima's
         own robust spread; windows more than 3 spreads (≥ 0.5 ms) above the line are a
         busy host and left out. Offset: the line of that slope lying on the lower envelope."""
@@ -197,23 +221,46 @@ class SampleClock:
         kk, tt = k - k0, t - t0
         p0 = self.nominal_period_s
         p = self._p
-        if len(k) >= 3:
+        # Recent windows weigh more (memory fit_memory_s): a crystal's period changes with
+        # temperature, and a 20 s unweighted fit followed a change of 500 ppm ~20 s late
+        # (stamps 3 ms off in between).
+        age_s = (kk[-1] - kk) * p0
+        if self.fit_memory_s > 0:
+            # windows older than 3 memories weigh < 5 %: left out (their residuals would also
+            # set the outlier bound after a change of the period)
+            horizon = max(3.0 * self.fit_memory_s, 3.5 * self.window_s)
+            sel = age_s <= horizon
+            kk, tt, age_s = kk[sel], tt[sel], age_s[sel]
+            w = np.exp(-age_s / self.fit_memory_s)
+        else:
+            w = np.ones(len(kk))
+        if len(kk) >= 3:
             keep = np.ones(len(kk), dtype=bool)
-            kc = kk - kk.mean()
-            p = float(np.dot(kc, tt - tt.mean()) / np.dot(kc, kc))    # plain fit: outliers first
+            # Residuals first about the previous line (not a fresh fit: with recent windows
+            # weighing most, one late window, a receive backlog, would tilt a fresh fit by
+            # thousands of ppm before it could be found late); windows more than 3 spreads
+            # above are left out, then the weighted fit, twice.
+            p = self._p
             for _ in range(2):
                 res = tt - p * kk
-                spread = max(1.4826 * float(np.median(np.abs(res[keep] - np.median(res[keep])))), 20e-6)
-                kc = kk[keep] - kk[keep].mean()
-                rc = (tt[keep] - p0 * kk[keep]) - (tt[keep] - p0 * kk[keep]).mean()
+                med = float(np.median(res[keep]))
+                spread = max(1.4826 * float(np.median(np.abs(res[keep] - med))), 20e-6)
+                keep = res - med < max(3 * spread, 0.5e-3)
+                if keep.sum() < 2:
+                    keep[:] = True
+                wk = w[keep]
+                kc = kk[keep] - np.average(kk[keep], weights=wk)
+                r = tt[keep] - p0 * kk[keep]
+                rc = r - np.average(r, weights=wk)
                 prior = (spread / (self.drift_prior_ppm * 1e-6 * p0)) ** 2
-                p = p0 + float(np.dot(kc, rc) / (np.dot(kc, kc) + prior))
-                res = tt - p * kk
-                keep = res - np.median(res) < max(3 * spread, 0.5e-3)
+                p = p0 + float(np.dot(wk * kc, rc) / (np.dot(wk * kc, kc) + prior))
             # A board crystal is within a few hundred ppm; reject fits that are not.
             if abs(p / p0 - 1.0) > 0.01:
                 p = self._p
-        self._p, self._a = p, float(np.min(tt - p * kk) + t0 - p * k0)
+        # The line lies on the lower envelope of the recent windows (anchor_s): an older
+        # window below it is from before a change of the period, not a faster frame.
+        recent = age_s <= max(self.anchor_s, self.window_s)
+        self._p, self._a = p, float(np.min((tt - p * kk)[recent]) + t0 - p * k0)
 
     def stamp(self, k: int) -> float:
         """Host time (s) of sample ``k``; call with increasing ``k``."""
@@ -397,6 +444,7 @@ class BoardStream:
         self._recent = set()
         self._sync_index = None
         self._scale = None
+        self._drift_reported = False
 
     @property
     def sync_heard(self) -> bool:
@@ -515,6 +563,11 @@ class BoardStream:
                 return None
         self._sync_index = max(index, self._sync_index or index)
         self._sync_clock.observe(index, rx_time_s)
+        problem = self._sync_clock.drift_problem()
+        if bool(problem) != self._drift_reported:
+            self._drift_reported = bool(problem)
+            self.events.append(("clock_drift", problem or f"sample clock back within ±"
+                                f"{self._sync_clock.plausible_drift_ppm:.0f} ppm ({self._sync_clock.drift_ppm:+.0f} ppm)"))
         return None
 
     def _seen(self, index):

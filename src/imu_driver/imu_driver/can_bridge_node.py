@@ -307,8 +307,10 @@ class CanBridgeNode(Node):
                 "clock": ("board's own (free-running, no SYNC)" if not st.sync_heard else
                           f"SYNC, shared by {self._sync_clock.users} bridges" if self._sync_clock else "SYNC, own"),
                 "filter_delay_compensation_ms": f"{st.filter_delay_s * 1e3:.2f}",
+                "clock_drift_ppm": f"{st.clock.drift_ppm:+.0f}",
             }
             hb = st.last_heartbeat_s
+            drift_problem = st.clock.drift_problem()
             new_error_frames = self.error_frames - self._prev_error_frames
             self._prev_error_frames = self.error_frames
         dt = max(now_m - self._prev_diag_time, 1e-6)
@@ -352,6 +354,8 @@ class CanBridgeNode(Node):
                 problems_warn.append("board SD card write failed")
         if new_error_frames:
             problems_warn.append(f"{new_error_frames} CAN error frames")
+        if drift_problem:
+            problems_warn.append(drift_problem)
         if delta["waiting_for_config"]:
             problems_warn.append("waiting for the board's CONFIG/STATUS frame")
         if st.calibration is not None and not st.calibration_applied:

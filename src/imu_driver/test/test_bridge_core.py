@@ -152,6 +152,72 @@ def test_clock_follows_lower_envelope_and_drift():
     assert clock.period_s == pytest.approx(period, rel=2e-5)
 
 
+def test_clock_follows_a_crystal_that_changes_by_500_ppm():
+    """The main board's period changes by +/-500 ppm at once (the fault suite's clock fault,
+    a cheap crystal's tolerance plus temperature) for 20 s and back: tracked silently, stamps
+    within 1 ms (a tenth of a period) of the sample instants throughout, no step."""
+    for ppm in (500.0, -500.0):
+        rng = np.random.default_rng(11)
+        p0 = 0.01
+        period = np.r_[np.full(3000, p0), np.full(2000, p0 * (1 + ppm * 1e-6)), np.full(3000, p0)]
+        t_true = 100.0 + np.r_[0.0, np.cumsum(period)[:-1]]
+        rx = t_true + 0.0002 + rng.exponential(0.0005, len(t_true))
+        clock = SampleClock(p0)
+        stamps, drift = [], []
+        for k in range(len(t_true)):
+            clock.observe(k, rx[k])
+            stamps.append(clock.stamp(k))
+            drift.append(clock.drift_ppm)
+            assert clock.drift_problem() == ""          # plausible: nothing to report
+        err = np.abs(np.array(stamps) - t_true - 0.0002)
+        assert clock.steps == 0
+        assert err[1000:].max() < 1e-3, f"{ppm:+.0f} ppm: {err[1000:].max() * 1e3:.2f} ms"
+        assert abs(drift[3000 + 500] - ppm) < 50.0       # the new period within 5 s
+        assert abs(drift[-1]) < 20.0
+
+
+def test_late_windows_do_not_tilt_the_recency_weighted_fit():
+    """Whole windows read 20-45 ms late (a receive backlog below the step threshold): with the
+    recent windows weighing most, a fresh fit through one would be off by thousands of ppm;
+    found late about the previous line, they are left out: stamps stay within 0.5 ms."""
+    rng = np.random.default_rng(0)
+    n = 3000
+    t_true = 50.0 + 0.01 * (1 + 30e-6) * np.arange(n)
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        rx = t_true + 0.0002 + rng.exponential(0.0005, n)
+        for w in rng.choice(n // 50, 4, replace=False):
+            rx[w * 50:(w + 1) * 50] += rng.uniform(0.02, 0.045)
+        clock = SampleClock(0.01)
+        err = []
+        for k in range(n):
+            clock.observe(k, rx[k])
+            err.append(clock.stamp(k) - t_true[k] - 0.0002)
+            assert abs(clock.drift_ppm) < 200.0 or k < 200
+        assert np.max(np.abs(err[200:])) < 5e-4 and clock.steps == 0
+
+
+def test_an_implausible_clock_is_tracked_and_reported():
+    """A SYNC period 2000 ppm off (beyond a crystal: wrong rate setting, faulty board): the
+    stamps still follow it, and the stream says so once (an event for the node's log) and
+    once more when it is back."""
+    stream = BoardStream(B)
+    cfg(stream)
+    p = 0.01 * (1 + 2000e-6)
+    out = [smp for k in range(1500) for smp in sample(stream, k, t=7.0 + k * p)]
+    assert stream.clock.drift_ppm == pytest.approx(2000.0, abs=20.0)
+    assert "+2000 ppm" in stream.clock.drift_problem() or "+1999 ppm" in stream.clock.drift_problem() \
+        or "+2001 ppm" in stream.clock.drift_problem()
+    assert out[-1].stamp_s == pytest.approx(7.0 + 1499 * p - stream.filter_delay_s, abs=3e-4)
+    kinds = [k for k, _ in stream.events]
+    assert kinds.count("clock_drift") == 1
+    t_end = 7.0 + 1499 * p
+    for k in range(1500, 3000):
+        sample(stream, k, t=t_end + (k - 1499) * 0.01)
+    assert stream.clock.drift_problem() == ""
+    assert [k for k, _ in stream.events].count("clock_drift") == 2 and "back within" in stream.events[-1][1]
+
+
 def test_clock_steps_on_large_jump():
     clock = SampleClock(0.01)
     for k in range(200):

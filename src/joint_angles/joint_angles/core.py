@@ -68,6 +68,11 @@ class HeadingCorrectionParameters:
     heading variance grows by ``gyro_scale_sigma² · pi · |turned|`` (a full 180° turn
     then adds ``(gyro_scale_sigma · pi)²``) and the filter follows the step after a turn.
     ``max_gap_s``: a larger step between stamps is propagated as this long (a gap).
+    ``stale_after_s`` / ``stale_turn_rate``: a segment whose samples are more than
+    ``stale_after_s`` apart was not measured meanwhile (its fusion resumes from the heading
+    it had): its heading relative to the others is off by what it turned in that time, so
+    the variance of every heading filter it takes part in grows by
+    ``min((stale_turn_rate · gap)², pi²)``; the observations then pull it back.
     """
 
     enabled: bool = True
@@ -81,6 +86,8 @@ class HeadingCorrectionParameters:
     min_axis_horizontal: float = 0.3
     gyro_scale_sigma: float = 0.01
     max_gap_s: float = 1.0
+    stale_after_s: float = 0.1
+    stale_turn_rate: float = math.radians(30.0)
 
 
 @dataclass(frozen=True)
@@ -196,15 +203,17 @@ def _y_axis(q: np.ndarray):
 # with numba when it is installed (the per-instant Python path costs ~60 us an instant).
 
 def _heading_chain_kernel(stamps, q, good, prox_idx, dist_idx, fstate, fparams, seg_state, stamp_state,
-                          counters, enabled, max_gap_s, min_h, turn_gain, pelvis_idx, corrected, p00_out):
+                          counters, enabled, max_gap_s, min_h, turn_gain, pelvis_idx, corrected, p00_out,
+                          last_good, stale_after_s, stale_rate):
     """Run the heading filters over ``stamps`` (N,) s.
 
     ``q`` (S, N, 4) normalised w,x,y,z (rows where ``good`` (S, N) is False are ignored);
     chain link c: ``prox_idx[c]`` → ``dist_idx[c]`` (segment indices), ``fstate[c]`` =
     (psi, rate, p00, p01, p11, updates), ``fparams[c]`` = (q, r_rate); ``seg_state[s]`` =
     (has last heading, last heading); ``stamp_state`` = (has last stamp, last stamp);
-    ``counters`` = (samples, non_increasing_stamps, gaps, stamp_resets).  Writes
-    ``corrected`` (S, N, 4) (NaN: not corrected) and ``p00_out`` (C, N); updates the states.
+    ``counters`` = (samples, non_increasing_stamps, gaps, stamp_resets); ``last_good`` (S,)
+    stamp of each segment's last good sample (NaN: none).  Writes ``corrected`` (S, N, 4)
+    (NaN: not corrected) and ``p00_out`` (C, N); updates the states.
     """
     n = stamps.shape[0]
     n_seg = q.shape[0]
@@ -212,6 +221,7 @@ def _heading_chain_kernel(stamps, q, good, prox_idx, dist_idx, fstate, fparams, 
     pi = math.pi
     two_pi = 2.0 * math.pi
     turned = np.zeros(n_seg)
+    stale_var = np.zeros(n_seg)
     has_turned = np.zeros(n_seg, dtype=np.bool_)
     done = np.zeros(n_seg, dtype=np.bool_)
     for i in range(n):
@@ -236,6 +246,13 @@ def _heading_chain_kernel(stamps, q, good, prox_idx, dist_idx, fstate, fparams, 
         for s in range(n_seg):
             has_turned[s] = False
             done[s] = False
+            stale_var[s] = 0.0
+            if good[s, i]:
+                lg = last_good[s]
+                if lg == lg and stamp_s - lg > stale_after_s:
+                    x = stale_rate * (stamp_s - lg)
+                    stale_var[s] = min(x * x, pi * pi)
+                last_good[s] = stamp_s
             if enabled and good[s, i]:
                 w = q[s, i, 0]
                 x = q[s, i, 1]
@@ -257,6 +274,8 @@ def _heading_chain_kernel(stamps, q, good, prox_idx, dist_idx, fstate, fparams, 
         for c in range(n_chain):
             pr = prox_idx[c]
             ds = dist_idx[c]
+            if enabled:
+                fstate[c, 2] += stale_var[pr] + stale_var[ds]
             if dt > 0.0 and enabled:
                 tv = turn_gain * ((turned[pr] if has_turned[pr] else 0.0) + (turned[ds] if has_turned[ds] else 0.0))
                 fq = fparams[c, 0]
@@ -375,6 +394,7 @@ class JointAngleEstimator:
         self._signs = self._contract_signs()
         self._last_stamp = None
         self._last_heading = {}   # seg -> heading (rad) of its y axis at the previous sample
+        self._last_good = {}      # seg -> stamp (s) of its last good sample
         self.counters = {"samples": 0, "non_increasing_stamps": 0, "gaps": 0, "stamp_resets": 0}
 
     def _contract_signs(self):
@@ -473,6 +493,15 @@ class JointAngleEstimator:
                 continue
             good[seg] = (w / n, x / n, y / n, z / n)
 
+        # A segment back after more than stale_after_s: its heading is stale (see the parameters).
+        stale = {}
+        for seg in good:
+            last = self._last_good.get(seg)
+            if last is not None and stamp_s - last > p.stale_after_s:
+                x = p.stale_turn_rate * (stamp_s - last)
+                stale[seg] = min(x * x, math.pi * math.pi)
+            self._last_good[seg] = stamp_s
+
         # How far each segment turned about the vertical since the previous sample.
         turned = {}
         if p.enabled:
@@ -492,6 +521,8 @@ class JointAngleEstimator:
             corrected["pelvis"] = good["pelvis"]
         for kind, side, prox, dist in self._chain:
             f = self._filters[dist]
+            if p.enabled:
+                f.p00 += stale.get(prox, 0.0) + stale.get(dist, 0.0)
             if dt > 0.0 and p.enabled:
                 f.predict(dt, turn_gain * (turned.get(prox, 0.0) + turned.get(dist, 0.0)))
             if dist not in good:
@@ -624,9 +655,14 @@ class JointAngleEstimator:
                                                          "stamp_resets")], np.int64)
         corrected = np.full((len(segs), n, 4), np.nan)
         p00 = np.empty((len(chain), n))
+        last_good = np.array([self._last_good.get(seg, math.nan) for seg in segs], float)
         kernel(stamps, q, good, prox_idx, dist_idx, fstate, fparams, seg_state, stamp_state,
                                 counters, bool(p.enabled), float(p.max_gap_s), float(p.min_axis_horizontal),
-                                p.gyro_scale_sigma ** 2 * math.pi, seg_index.get("pelvis", -1), corrected, p00)
+                                p.gyro_scale_sigma ** 2 * math.pi, seg_index.get("pelvis", -1), corrected, p00,
+                                last_good, float(p.stale_after_s), float(p.stale_turn_rate))
+        for k, seg in enumerate(segs):
+            if last_good[k] == last_good[k]:
+                self._last_good[seg] = float(last_good[k])
         for f, st in zip(filters, fstate):
             f.psi, f.rate, f.p00, f.p01, f.p11 = (float(v) for v in st[:5])
             f.updates = int(st[5])

@@ -378,7 +378,9 @@ class JointAngleNode(Node):
             elif st.last_wall is None:
                 parts.append(f"segment {s} missing (never received)")
             else:
-                parts.append(f"segment {s} missing (silent for {now - st.last_wall:.3f} s)")
+                # Stable while the segment stays silent (a changing text would re-publish
+                # /diagnostics at every instant).
+                parts.append(f"segment {s} missing (no sample after stamp {st.newest_ns * 1e-9:.3f} s)")
         return "; ".join(parts) or reason
 
     # --- diagnostics ---------------------------------------------------------------------

@@ -228,3 +228,43 @@ def test_uncertainty_follows_the_inputs_inclination_sigma():
     assert sig["knee_flexion_r"] == pytest.approx(5.0 * DEG)                  # sqrt(3² + 4²)
     assert sig["ankle_dorsiflexion_r"] == pytest.approx(math.hypot(4.0, 1.0) * DEG)  # NaN -> default
     assert sig["hip_flexion_r"] == pytest.approx(math.hypot(1.0, 3.0) * DEG)
+
+
+def test_a_segment_back_after_a_silence_has_a_stale_heading_and_says_so():
+    """thigh_r silent for 3 s; its fusion resumes 40° off in heading (the turn it missed):
+    the heading uncertainty of every filter it is in grows at once, so hip rotation is NaN
+    (above 15°) rather than 40° off, and the observations pull the heading back."""
+    from joint_angles.pairing import suppress_uncertain
+    t = np.arange(0, 30.0, 0.01)
+    ori, (hip, _, _) = _gait(t)
+    silent = (t >= 10.0) & (t < 13.0)
+    stale = Rotation.from_euler("z", 40.0 * DEG)
+    j_rot = list(JointAngleEstimator(RIGHT_LEG_SEGMENTS).names).index("hip_rotation_r")
+    out = {}
+    for label, params in (("on", HeadingCorrectionParameters()),
+                          ("off", HeadingCorrectionParameters(stale_turn_rate=0.0))):
+        est = JointAngleEstimator(RIGHT_LEG_SEGMENTS, params)
+        rot_err, rot_sig, head_sig = [], [], []
+        for i in range(len(t)):
+            q = {s: rotation_to_wxyz(r[i]) for s, r in ori.items()}
+            if silent[i]:
+                del q["thigh_r"]
+            elif t[i] >= 13.0:
+                q["thigh_r"] = rotation_to_wxyz(stale * ori["thigh_r"][i])
+            smp = est.update_wxyz(t[i], q)
+            a, s, _ = suppress_uncertain(smp.angles, smp.sigma, smp.valid, 15.0 * DEG)
+            rot_err.append(abs(a[j_rot] - hip[i, 2]) / DEG)
+            rot_sig.append(s[j_rot] / DEG)
+            head_sig.append(est.heading_sigma("thigh_r") / DEG)
+        out[label] = np.array(rot_err), np.array(rot_sig), np.array(head_sig)
+    err, sig, head = out["on"]
+    back = int(np.flatnonzero(t >= 13.0)[0])
+    assert head[back] > 45.0 and head[back - 1] < 10.0     # 90° prior (30 °/s x 3 s), one observation
+    assert np.isnan(err[back:back + 20]).all()             # NaN, not 40° off
+    # whenever hip rotation is published after the return it is within 3 of its sigmas
+    shown = np.isfinite(err[back:])
+    assert np.all(err[back:][shown] <= 3.0 * sig[back:][shown] + 1.0)
+    assert np.nanmax(err[t > 20.0]) < 6.0 and head[-1] < 15.0   # recovered by itself
+    # without the inflation the stale heading is published as valid, far off
+    err_off = out["off"][0]
+    assert np.nanmax(err_off[back:back + 200]) > 20.0

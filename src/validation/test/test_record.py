@@ -131,6 +131,50 @@ def test_records_live_topics_readable_by_rosbags_and_mcap(ctx, tmp_path):
     assert BagReader(bag).session_info()["session_id"] == "walk-2"
 
 
+def test_reports_a_topic_that_stops_flowing_and_its_return(ctx, tmp_path):
+    """A flowing topic whose publisher goes away (a killed process) is a WARN on /diagnostics
+    from the recorder naming it, within its stall limit; OK again when it flows."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from imu_driver.ros_common import DIAGNOSTICS_QOS
+    src = rclpy.create_node("fake_fusion", context=ctx)
+    pub = src.create_publisher(Imu, "/thigh_r/imu/data", IMU_QOS)
+    statuses = []   # (monotonic s, level, message) of the recorder's flow status
+    src.create_subscription(DiagnosticArray, "/diagnostics", lambda m: statuses.extend(
+        (time.monotonic(), s.level[0], s.message) for s in m.status if s.name == "recorder: topic flow"),
+        DIAGNOSTICS_QOS)
+    rec = RecorderNode(context=ctx, parameter_overrides=[
+        Parameter("output", value=str(tmp_path / "flow")), Parameter("discovery_period_s", value=0.1),
+        Parameter("flow_stall_periods", value=20.0), Parameter("flow_min_stall_s", value=0.1)])
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(src)
+    ex.add_node(rec)
+    try:
+        assert spin_until(ex, lambda: pub.get_subscription_count() > 0 and "/thigh_r/imu/data" in rec.counts, 10.0)
+        sent = []
+        timer = src.create_timer(0.01, lambda: (pub.publish(make_imu(len(sent), "thigh_r")),
+                                                sent.append(time.monotonic())))   # 100 Hz
+        assert spin_until(ex, lambda: len(sent) >= 150, 10.0)
+        timer.cancel()
+        t_stop = sent[-1]
+        rate = (len(sent) - 1) / (sent[-1] - sent[0])
+        assert spin_until(ex, lambda: any(lv == 1 and t > t_stop for t, lv, _ in statuses), 5.0), statuses[-3:]
+        t_warn, _, text = next(x for x in statuses if x[1] == 1 and x[0] > t_stop)
+        assert "/thigh_r/imu/data" in text
+        said_hz = float(text.split("(was ")[1].split(" Hz")[0])
+        assert said_hz == pytest.approx(rate, rel=0.3)
+        # 20 periods + the check period (50 ms); generous for a loaded host
+        assert 15.0 / rate < t_warn - t_stop < 20.0 / rate + 0.4
+        pub.publish(make_imu(len(sent), "thigh_r"))
+        assert spin_until(ex, lambda: statuses[-1][1] == 0 and statuses[-1][0] > t_warn, 5.0)
+        assert rec._flow.returns == 1
+    finally:
+        rec.close()
+        ex.shutdown()
+        rec.destroy_node()
+        src.destroy_node()
+
+
 def test_explicit_topic_list_and_bad_parameters(ctx, tmp_path):
     with pytest.raises(ParameterError, match="'topics'"):
         RecorderNode(context=ctx, parameter_overrides=[Parameter("output", value=str(tmp_path / "a")),

@@ -9,6 +9,11 @@ so a SIGKILL loses at most that much (``ros2 run validation repair BAG`` then ma
 the bag readable).  The session context (subject, session, rig) goes into an MCAP
 metadata record ``marcha_session`` and a latched ``/session_info`` std_msgs/String
 JSON message; the calibration arrives on the recorded ``*/calibration`` topics.
+
+It also watches the flow of the streams it records (:mod:`validation.flow_watch`): a
+sensor or joint-angle topic that was flowing and stops for ``flow_stall_periods`` of its
+periods is a WARN ``recorder: topic flow`` on ``/diagnostics`` naming it, at once, and OK
+again at its next message: a killed process cannot report itself, a survivor does.
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ from imu_driver.ros_common import (CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, JO
                                    DiagnosticsPublisher, ParameterError, declare, run_node)
 from validation.bagio import (COMPRESSIONS, SESSION_INFO_TOPIC, SESSION_METADATA_NAME, BagError,
                               BagWriter, qos_dict, qos_profile_to_dict)
+from validation.flow_watch import FlowWatch
 
 _SEG = "|".join(contract.SEGMENTS)
 # Every stream of the public contract, in any of the contract's segment namespaces.
@@ -35,6 +41,11 @@ CONTRACT_TOPIC_REGEX = (rf"^/({_SEG})/({re.escape(contract.TOPIC_IMU_RAW)}|{re.e
                         rf"|{contract.TOPIC_CALIBRATION})$"
                         rf"|^/{contract.TOPIC_JOINT_ANGLES}$|^/calibration/status$"
                         rf"|^{re.escape(contract.TOPIC_DIAGNOSTICS)}$")
+
+
+# Streams whose stopping means a dead or stuck producer (sensor data and joint angles).
+FLOW_TOPIC_REGEX = (rf"/({re.escape(contract.TOPIC_IMU_RAW)}|{re.escape(contract.TOPIC_IMU)})$"
+                    rf"|^/{contract.TOPIC_JOINT_ANGLES}$")
 
 
 def contract_qos(topic: str) -> QoSProfile:
@@ -114,6 +125,18 @@ class RecorderNode(Node):
                                               "sensor (six-position) calibration files to store in the bag.",
                                               read_only=True)
         p["notes"] = declare(self, "notes", "", "Free text stored with the session.", read_only=True)
+        p["flow_stall_periods"] = declare(self, "flow_stall_periods", 25.0, "A recorded topic that was flowing "
+                                          "and gets no message for this many of its periods is reported "
+                                          "(WARN on /diagnostics) until it flows again.", read_only=True,
+                                          min_value=2.0, max_value=10000.0)
+        p["flow_min_stall_s"] = declare(self, "flow_min_stall_s", 0.2, "Shortest silence (s) reported as a "
+                                        "stopped topic (fast streams).", read_only=True, min_value=0.0,
+                                        max_value=60.0)
+        p["flow_check_period_s"] = declare(self, "flow_check_period_s", 0.05, "Period (s) of the topic flow "
+                                           "check.", read_only=True, min_value=0.01, max_value=5.0)
+        p["flow_topic_regex"] = declare(self, "flow_topic_regex", FLOW_TOPIC_REGEX, "Python regex of the recorded "
+                                        "topics whose flow is watched (default: the sensor and joint-angle "
+                                        "streams; status topics publish on change and may rest).", read_only=True)
         for key in ("topics", "board_ids", "firmware_versions"):
             p[key] = list(p[key] or [])
         for seg in p["segments"]:
@@ -129,6 +152,10 @@ class RecorderNode(Node):
             self._regex = re.compile(p["topic_regex"])
         except re.error as exc:
             raise ParameterError(f"parameter 'topic_regex': invalid regex: {exc}") from None
+        try:
+            self._flow_regex = re.compile(p["flow_topic_regex"])
+        except re.error as exc:
+            raise ParameterError(f"parameter 'flow_topic_regex': invalid regex: {exc}") from None
         for t in p["topics"]:
             if not t.startswith("/"):
                 raise ParameterError(f"parameter 'topics': {t!r} must be an absolute topic name")
@@ -163,10 +190,17 @@ class RecorderNode(Node):
         self._closed = False
         # Receive time: the node clock (sim time when use_sim_time), else the cheaper system clock.
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
+        # Flow watch: another process dying shows here as its topics stopping (it cannot
+        # report its own death); wall-clock arrival times, also with sim time.
+        self._flow = FlowWatch(p["flow_stall_periods"], p["flow_min_stall_s"])
+        self._flow_period_s = p["flow_check_period_s"]
+        self._last_flow_check = time.monotonic()
         self._diag = DiagnosticsPublisher(self, hardware_id="recorder")
         self._diag.add_task("recording", self._diagnose)
+        self._diag.add_task("topic flow", self._diagnose_flow)
         self._discovery_timer = self.create_timer(p["discovery_period_s"], self.discover)
         self._flush_timer = self.create_timer(p["flush_period_s"], self._flush)
+        self._flow_timer = self.create_timer(self._flow_period_s, self._check_flow)
         what = ", ".join(p["topics"]) if p["topics"] else f"regex {p['topic_regex']}"
         self.get_logger().info(
             f"recording to {self.bag_path} ({p['compression']}, flush every {p['flush_period_s']} s, "
@@ -232,8 +266,10 @@ class RecorderNode(Node):
                 continue
             qos = matching_qos(name, pub_qos)
             self.counts[name] = 0
+            watched = bool(self._flow_regex.search(name))
             self._subs[name] = self.create_subscription(
-                cls, name, lambda data, topic=name: self._on_message(topic, data), qos, raw=True)
+                cls, name, lambda data, topic=name, watched=watched: self._on_message(topic, data, watched),
+                qos, raw=True)
             self.get_logger().info(f"recording {name} [{types[0]}] ({qos.reliability.name.lower()}, "
                                    f"{qos.durability.name.lower()}, depth {qos.depth})")
 
@@ -246,9 +282,12 @@ class RecorderNode(Node):
         from validation.bagio import message_class
         return message_class(type_name)
 
-    def _on_message(self, topic: str, data: bytes) -> None:
+    def _on_message(self, topic: str, data: bytes, watched: bool = False) -> None:
         if self.error or self._closed:
             return
+        if watched and self._flow.seen(topic, time.monotonic()):
+            self.get_logger().info(f"{topic} flows again")
+            self._diag.publish()   # back: say so now, not at the next period
         try:
             self.writer.write(topic, self.get_clock().now().nanoseconds if self._sim_time else time.time_ns(), data)
         except BagError as exc:
@@ -269,6 +308,34 @@ class RecorderNode(Node):
             self.error = str(exc)
             self.get_logger().error(f"recording stopped: {exc}")
 
+    def _check_flow(self) -> None:
+        if self._closed:
+            return
+        now = time.monotonic()
+        late = now - self._last_flow_check
+        self._last_flow_check = now
+        if late > 4.0 * self._flow_period_s:
+            # This process itself was starved: the messages it has not processed yet are
+            # queued, not missing. Judge at the next check.
+            return
+        stopped = self._flow.check(now)
+        if stopped:
+            for topic, silent, period in stopped:
+                self.get_logger().warn(f"{topic}: no message for {silent:.2f} s (it flowed at "
+                                       f"{1.0 / period:.3g} Hz): its publisher stopped or died")
+            self._diag.publish()
+
+    def _diagnose_flow(self):
+        now = time.monotonic()
+        f = self._flow
+        values = {"flowing": f.flowing(), "stalls": f.stalls, "returns": f.returns}
+        for topic, silent, _ in f.stalled(now):
+            values[f"{topic} silent_s"] = f"{silent:.2f}"
+        problem = f.describe(now)
+        if problem:
+            return DiagnosticsPublisher.WARN, problem, values
+        return DiagnosticsPublisher.OK, f"{f.flowing()} topics flowing", values
+
     def _diagnose(self):
         n = sum(self.counts.values())
         values = {"bag": str(self.bag_path), "topics": len(self._subs), "messages": n}
@@ -287,7 +354,7 @@ class RecorderNode(Node):
         if self._closed:
             return
         self._closed = True
-        for timer in (self._discovery_timer, self._flush_timer):
+        for timer in (self._discovery_timer, self._flush_timer, self._flow_timer):
             self.destroy_timer(timer)
         for sub in self._subs.values():
             self.destroy_subscription(sub)
