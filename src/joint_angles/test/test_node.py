@@ -36,12 +36,17 @@ def make_node(harness, **params):
     return harness.add_node(JointAngleNode(context=harness.context, parameter_overrides=overrides))
 
 
-def test_one_joint_state_per_instant_with_copied_stamps_despite_skew_and_order(harness):
-    make_node(harness, deadline_s=0.5)  # a long deadline: this test is about pairing, not timing
+def start_right_leg(harness, **params):
+    """The node with ``params``, test publishers for the right leg, recording, spinning, matched."""
+    make_node(harness, **params)
     harness.imu_publishers(RIGHT_LEG_SEGMENTS)
     harness.record()
     harness.start()
     harness.wait_matched()
+
+
+def test_one_joint_state_per_instant_with_copied_stamps_despite_skew_and_order(harness):
+    start_right_leg(harness, deadline_s=0.5)  # a long deadline: this test is about pairing, not timing
     rng = np.random.default_rng(7)
     n = 40
     sent = []
@@ -76,11 +81,7 @@ def test_one_joint_state_per_instant_with_copied_stamps_despite_skew_and_order(h
 
 
 def test_nan_orientation_invalidates_its_joints_and_is_diagnosed(harness):
-    make_node(harness, deadline_s=0.5, diagnostics_period_s=30.0)
-    harness.imu_publishers(RIGHT_LEG_SEGMENTS)
-    harness.record()
-    harness.start()
-    harness.wait_matched()
+    start_right_leg(harness, deadline_s=0.5, diagnostics_period_s=30.0)
     for k in range(10):
         ori, _ = posture(k)
         for seg in RIGHT_LEG_SEGMENTS:
@@ -107,11 +108,7 @@ def test_nan_orientation_invalidates_its_joints_and_is_diagnosed(harness):
 
 def test_a_tolerance_not_below_half_the_sample_period_is_an_error(harness):
     # 6 ms tolerance at 100 Hz: two consecutive samples of a segment could share an instant.
-    make_node(harness, deadline_s=0.5, sync_tolerance_s=0.006, diagnostics_period_s=0.2)
-    harness.imu_publishers(RIGHT_LEG_SEGMENTS)
-    harness.record()
-    harness.start()
-    harness.wait_matched()
+    start_right_leg(harness, deadline_s=0.5, sync_tolerance_s=0.006, diagnostics_period_s=0.2)
     for k in range(10):
         ori, _ = posture(k)
         for seg in RIGHT_LEG_SEGMENTS:
