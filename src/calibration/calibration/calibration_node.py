@@ -27,7 +27,7 @@ from std_srvs.srv import Trigger
 from imu_driver.contract import RIGHT_LEG_SEGMENTS, TOPIC_CALIBRATION, TOPIC_IMU_RAW, check_segment, imu_frame
 from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, DiagnosticsPublisher, ParameterError, declare,
                                    ns_to_stamp, refuse_read_only_changes, rotation_to_quaternion_msg, run_node,
-                                   stamp_to_ns)
+                                   stamp_to_ns, WarningThrottle)
 
 from . import session_file
 from .anatomical import (CalibrationError, CalibrationThresholds, calibrate, required_phases, scan_protocol)
@@ -69,6 +69,7 @@ class _SensorBuffer:
 class CalibrationNode(Node):
     def __init__(self, **kwargs):
         super().__init__("calibration_node", **kwargs)
+        self._warn = WarningThrottle(self.get_logger())  # per (problem, segment), 5 s
         segs = declare(self, "segments", list(RIGHT_LEG_SEGMENTS),
                        "Segments that wear a sensor (contract names).", read_only=True)
         try:
@@ -161,16 +162,16 @@ class CalibrationNode(Node):
         ns = stamp_to_ns(msg.header.stamp)
         if buf.stamps and ns <= buf.stamps[-1]:
             buf.rejected_stamp += 1
-            self.get_logger().warning(f"{seg}: stamp not increasing ({buf.rejected_stamp} samples dropped)",
-                                      throttle_duration_sec=5.0)
+            self._warn.warning(("stamp", seg), lambda: f"{seg}: stamp not increasing "
+                                                       f"({buf.rejected_stamp} samples dropped)")
             return
         w, a = msg.angular_velocity, msg.linear_acceleration
         gyro, accel = (w.x, w.y, w.z), (a.x, a.y, a.z)
         if not all(np.isfinite(gyro + accel)):
             # Kept: the calibration refuses a phase containing it, naming the segment.
             buf.nonfinite += 1
-            self.get_logger().warning(f"{seg}: non-finite IMU sample ({buf.nonfinite} so far)",
-                                      throttle_duration_sec=5.0)
+            self._warn.warning(("non_finite", seg), lambda: f"{seg}: non-finite IMU sample "
+                                                            f"({buf.nonfinite} so far)")
         buf.stamps.append(ns)
         buf.gyro.append(gyro)
         buf.accel.append(accel)

@@ -26,7 +26,7 @@ from std_srvs.srv import Trigger
 
 from imu_driver.contract import SEGMENTS, TOPIC_DIAGNOSTICS, TOPIC_IMU_RAW, segment_from_namespace
 from imu_driver.ros_common import (CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, declare,
-                                   refuse_read_only_changes, run_node)
+                                   refuse_read_only_changes, run_node, WarningThrottle)
 
 from .board_file import write_board_file
 from .sensor_model import (FACES, PositionStats, SensorCalibrationError, accept_gyro_correction, face_of,
@@ -52,6 +52,7 @@ MAX_STREAM_SAMPLES = 200_000
 class SensorCalibrationNode(Node):
     def __init__(self, **kwargs):
         super().__init__("sensor_calibration", **kwargs)
+        self._warn = WarningThrottle(self.get_logger())  # per problem, 5 s
         self._board_id = declare(self, "board_id", -1, "Board id; -1 = take it from the bridge's diagnostics.",
                                  read_only=True, min_value=-1, max_value=15)
         self._firmware = declare(self, "firmware_version", "", "Firmware version; '' = from the bridge's "
@@ -164,8 +165,8 @@ class SensorCalibrationNode(Node):
         g = np.array([msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z])
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(g))):
             self._nonfinite += 1
-            self.get_logger().warning(f"non-finite IMU sample ({self._nonfinite} so far), window restarted",
-                                      throttle_duration_sec=5.0)
+            self._warn.warning("non_finite", lambda: f"non-finite IMU sample ({self._nonfinite} so far), "
+                                                      "window restarted")
             self._stamps.clear(), self._accel.clear(), self._gyro.clear()
             return
         t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
