@@ -179,14 +179,10 @@ class JointAngleNode(Node):
     def _on_imu(self, data: bytes, seg: str) -> None:
         # Raw subscription: the few fields needed are read from the CDR bytes (imu_cdr),
         # ten times cheaper than rclpy building the message.
-        now = time.monotonic()
-        st = self._state[seg]
-        st.received += 1
-        st.last_wall = now
         fields = decode_imu(data)
         if fields is None:  # an encoding imu_cdr does not read: rclpy's deserialiser
             fields = imu_fields(deserialize_message(data, Imu))
-        self._on_fields(fields, seg, now, st)
+        self._on_fields(fields, seg)
 
     def take_local_input(self, seg: str):
         """Composition in one process (``validation.graph``): stop taking ``<seg>/imu/data``
@@ -196,16 +192,14 @@ class JointAngleNode(Node):
         if self._subs[i] is not None:
             self.destroy_subscription(self._subs[i])
             self._subs[i] = None
-        state = self._state[seg]
+        return lambda fields: self._on_fields(fields, seg)
 
-        def deliver(fields):
-            now = time.monotonic()
-            state.received += 1
-            state.last_wall = now
-            self._on_fields(fields, seg, now, state)
-        return deliver
-
-    def _on_fields(self, fields, seg: str, now: float, st) -> None:
+    def _on_fields(self, fields, seg: str) -> None:
+        """One ``imu/data`` sample as :func:`imu_driver.imu_cdr.decode_imu` fields."""
+        now = time.monotonic()
+        st = self._state[seg]
+        st.received += 1
+        st.last_wall = now
         sec, nanosec, frame_id, v = fields
         t_ns = sec * 1_000_000_000 + nanosec
         if not self._stamp_plausible(seg, t_ns, now):
