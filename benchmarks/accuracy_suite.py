@@ -94,7 +94,7 @@ def thesis_angles(t, streams_min_max, segments):
 
 
 def run_subject(seed: int, segments: tuple, walk_s: float, study_dir: str, thesis_dir: str = "") -> dict:
-    from calibration.sensor_model import accept_gyro_correction, fit_six_position, positions_from_stream
+    from calibration.sensor_model import calibrate_board
     from imu_driver.simulation import write_ground_truth_csv
     from validation.pipeline import run_pipeline
     from validation.simbag import BASE_STAMP_NS, simulated_raw_streams, write_raw_bag
@@ -108,10 +108,7 @@ def run_subject(seed: int, segments: tuple, walk_s: float, study_dir: str, thesi
     for seg in segments:
         rec = model.simulate_six_position(seed=seed, segment=seg, gravity_mps2=LOCAL_GRAVITY)
         a6, g6 = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
-        positions = positions_from_stream(a6, g6, rec.rate_hz)
-        fit = fit_six_position(positions, g=LOCAL_GRAVITY)
-        # As the lab's sensor-calibration node: the gyro correction from the turns between faces.
-        accept_gyro_correction(fit, rec.t, a6, g6, [p.window for p in positions])
+        fit, positions, _ = calibrate_board(rec.t, a6, g6, rec.rate_hz, g=LOCAL_GRAVITY)
         streams[seg] = fit.apply(*nominal[seg])
         min_max[seg] = fit_min_max(positions, g=LOCAL_GRAVITY).apply(*nominal[seg])
     trial = os.path.join(study_dir, f"sim{seed:03d}_walk")

@@ -29,7 +29,7 @@ mean of the bow's ω), ``bow-rotvec`` (rotation-vector axis), ``bow+squat`` (the
 release), ``hip-line-gyro``/``hip-line-accel`` (level hip line from either), ``hip-line``
 (the default). ``--board-gyro matrix`` (the default) also applies each board's gyro
 scale/cross-axis correction fitted from the six-position turns
-(``sensor_model.accept_gyro_correction``), as the board files carry it and the bridge
+(``sensor_model.calibrate_board``), as the board files carry it and the bridge
 applies it; ``bias`` leaves it out (the previous release).
 """
 from __future__ import annotations
@@ -49,7 +49,7 @@ for pkg in ("imu_driver", "calibration"):
 
 from calibration import anatomical as an  # noqa: E402
 from calibration.anatomical import CalibrationError, calibrate  # noqa: E402
-from calibration.sensor_model import accept_gyro_correction, fit_six_position, positions_from_stream  # noqa: E402,E501
+from calibration.sensor_model import calibrate_board  # noqa: E402
 from imu_driver.contract import SEGMENTS  # noqa: E402
 from imu_driver.rotations import Rotation, inclination_heading_error_deg, rotation_to_wxyz  # noqa: E402
 from imu_driver.simulation import Mpu6050Model, draw_subject, simulate_session  # noqa: E402
@@ -62,10 +62,9 @@ def measured_signals(session, model, seed, board_gyro="matrix"):
     for seg in session.segments:
         rec = model.simulate_six_position(seed=seed, segment=seg, gravity_mps2=session.gravity_mps2)
         a6, g6 = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
-        positions = positions_from_stream(a6, g6, rec.rate_hz)
-        fit = fit_six_position(positions, g=session.gravity_mps2)
-        if board_gyro == "matrix":
-            accept_gyro_correction(fit, rec.t, a6, g6, [p.window for p in positions])
+        fit, _, _ = calibrate_board(rec.t, a6, g6, rec.rate_hz, g=session.gravity_mps2)
+        if board_gyro == "bias":
+            fit.gyro_correction = np.eye(3)   # the previous release's board calibration
         ac, gc = model.measure(session, seg, noise_seed=seed)
         accel[seg], gyro[seg] = fit.apply(*model.counts_to_si(ac, gc))
     return gyro, accel

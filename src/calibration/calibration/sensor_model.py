@@ -355,3 +355,15 @@ def accept_gyro_correction(fit: SensorFit, t, accel_nominal, gyro_nominal, windo
     if info["used"]:
         fit.gyro_correction = k
     return info
+
+
+def calibrate_board(t, accel_nominal, gyro_nominal, rate_hz: float, g: float = GRAVITY_M_S2):
+    """The once-per-board calibration from one continuous six-position recording at nominal
+    scale (``t`` (N,) s, ``accel_nominal``/``gyro_nominal`` (N, 3)): the still faces
+    (:func:`positions_from_stream`), :func:`fit_six_position`, and the gyro correction from
+    the turns between them (:func:`accept_gyro_correction`). Returns ``(fit, positions,
+    gyro_fit_summary)``, what :func:`calibration.board_file.write_board_file` takes."""
+    positions = positions_from_stream(accel_nominal, gyro_nominal, rate_hz)
+    fit = fit_six_position(positions, g=g)
+    gyro_fit = accept_gyro_correction(fit, t, accel_nominal, gyro_nominal, [p.window for p in positions])
+    return fit, positions, gyro_fit

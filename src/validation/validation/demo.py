@@ -62,7 +62,7 @@ def calibrate_simulated_boards(directory, segments, board_ids, seed, rate_hz, ac
     (``Mpu6050Model.simulate_six_position``) fitted by ``calibration.sensor_model`` and
     written as ``board_<id>.yaml``, the files the bridges apply."""
     from calibration.board_file import write_board_file
-    from calibration.sensor_model import accept_gyro_correction, fit_six_position, positions_from_stream
+    from calibration.sensor_model import calibrate_board
     from imu_driver.firmware import mpu6050
     from imu_driver.simulation import Mpu6050Model
 
@@ -73,11 +73,7 @@ def calibrate_simulated_boards(directory, segments, board_ids, seed, rate_hz, ac
     for seg in segments:
         rec = model.simulate_six_position(seed=seed, segment=seg, gravity_mps2=local_gravity_mps2)
         accel, gyro = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
-        positions = positions_from_stream(accel, gyro, rec.rate_hz)
-        fit = fit_six_position(positions, g=local_gravity_mps2)
-        # The gyro's scale/cross-axis correction from the turns between the faces, as the
-        # sensor-calibration node fits it.
-        gyro_fit = accept_gyro_correction(fit, rec.t, accel, gyro, [p.window for p in positions])
+        fit, positions, gyro_fit = calibrate_board(rec.t, accel, gyro, rec.rate_hz, g=local_gravity_mps2)
         write_board_file(os.path.join(directory, f"board_{board_ids[seg]}.yaml"), fit, board_ids[seg],
                          accel_range_g, gyro_range_dps, segment=seg, positions=positions, gyro_fit=gyro_fit)
 
