@@ -59,10 +59,14 @@ ACCEL_COUNTS_PER_MPS2 = 4096 / 9.80665          # ±8 g
 
 
 def index_of(msg):
-    """The sample index a message of :func:`index_source` carries."""
-    x = round(msg.linear_acceleration.x * ACCEL_COUNTS_PER_MPS2)
-    y = round(msg.linear_acceleration.y * ACCEL_COUNTS_PER_MPS2)
-    return x + 16384 + 32768 * y
+    """The sample index an imu/data_raw message of :func:`index_source` carries (a message,
+    or its serialized bytes as the bridge publishes them)."""
+    if isinstance(msg, bytes):
+        from imu_driver import imu_cdr
+        ax, ay = imu_cdr.decode_imu(msg)[3][imu_cdr.LINEAR_ACCELERATION][:2]
+    else:
+        ax, ay = msg.linear_acceleration.x, msg.linear_acceleration.y
+    return round(ax * ACCEL_COUNTS_PER_MPS2) + 16384 + 32768 * round(ay * ACCEL_COUNTS_PER_MPS2)
 
 
 def rss_mib():
@@ -130,13 +134,13 @@ def thread_cpu(thread):
 
 def record_publishes(bridge, sink):
     """Wrap the bridge's publisher: (sample index, wall time before and after publish()) per sample."""
-    inner = bridge.pub.publish
+    inner = bridge.raw_pub.publish
 
-    def publish(msg):
+    def publish(data):
         t = time.time()
-        inner(msg)
-        sink.append((index_of(msg), t, time.time()))
-    bridge.pub.publish = publish
+        inner(data)
+        sink.append((index_of(data), t, time.time()))
+    bridge.raw_pub.publish = publish
 
 
 def main():

@@ -24,7 +24,9 @@ the simulator's truth:
   same count between faults);
 * gap: longest time the controller received no message at all;
 * diag: time from the injection to the first new WARN/ERROR status on /diagnostics about
-  it (and from which node); ``ja diag``: the joint_angle_node's own report;
+  it (and from which node); ``ja diag``: the joint_angle_node's own report; for a killed
+  process only a survivor's status naming what it provided counts (the recorder: the
+  bridges' recording watch, read until 25 s after the kill, past the DDS lease);
 * recovery: from the end of the fault (or the restart) to the first message after which
   0.5 s of messages have every affected joint valid;
 * bag lost: raw samples that reached the bus but are not in the bag / instants with every
@@ -50,6 +52,10 @@ import graph_harness as gh  # noqa: E402
 SETTLE_S = 2.0
 RECOVERY_TIMEOUT_S = 30.0
 RECORDER_GAP_WINDOW_S = 15.0
+# After the recorder's SIGKILL the run goes on this long (from the kill): the killed
+# recorder's DDS participant stays in the graph until its lease expires (Fast DDS default
+# 20 s), and the bridges' recording watch is read until then.
+RECORDER_LEASE_WAIT_S = 25.0
 FAR_OFF_DEG = 10.0
 
 
@@ -147,7 +153,8 @@ class Run:
         self.segments = contract.SEGMENTS if args.segments == "all" else tuple(args.segments.split(","))
         self.channel = f"faults-{os.getpid()}"
         self.sched = build_schedule(args)
-        walk_s = 45.0 + sum(d + 8.0 for _, _, d, _, _ in self.sched) + 60.0
+        walk_s = 45.0 + sum(d + 8.0 + (RECORDER_LEASE_WAIT_S if n.startswith("recorder") else 0.0)
+                            for n, _, d, _, _ in self.sched) + 60.0
         print(f"generating the simulated session ({walk_s:.0f} s walking, {len(self.segments)} IMUs) ...",
               file=sys.stderr, flush=True)
         self.rp = gh.RigProcess(self.segments, args.rate, walk_s, args.seed, self.channel, workdir,
@@ -237,6 +244,8 @@ class Run:
             t_rec = time.time()
             print(f"  {name}: {t_rec - t1:.1f} s to recover in the rig's view", file=sys.stderr, flush=True)
             self.events.append({"name": name, "segments": segs, "t_inject": t0, "t_end": t1, "affected": affected})
+            if name.startswith("recorder"):
+                time.sleep(max(0.0, t0 + RECORDER_LEASE_WAIT_S - time.time()))
             time.sleep(SETTLE_S)
         self.t_stop = time.time()
         time.sleep(1.0)
@@ -335,8 +344,10 @@ def analyse(run: Run, ctl: gh.ControllerLog):
             if r["t"] < t0:
                 prev_level[r["d"]] = (r["l"], r["m"])
                 continue
-            if r["t"] > min(t_hi + 5.0, t_next):
-                break       # the next fault's reports are not about this one
+            # The next fault's reports are not about this one; a killed recorder may only be
+            # noticed when its DDS lease expires: up to the next fault.
+            if r["t"] > (t_next if ev["name"].startswith("recorder") else min(t_hi + 5.0, t_next)):
+                break
             if r["l"] < 1:
                 continue
             pl, pm = prev_level.get(r["d"], (0, ""))
@@ -393,6 +404,16 @@ def analyse(run: Run, ctl: gh.ControllerLog):
         first2 = np.flatnonzero(r2.any(axis=1))
         total["rec_tail_s"] = (k_kill - last1.max()) * period if last1.size else math.nan
         total["rec_gap_s"] = (first2.min() - k_kill) * period if first2.size else math.nan
+        # The bridges' recording watch: first report of the kill, and when it was back to OK
+        # (the killed recorder's participant gone from the graph).
+        t_kill = rec_ev[0]["t_inject"]
+        bridge = [r for r in diag if r["t"] > t_kill and "can_bridge" in r["d"].split(":")[0]]
+        first = next((r for r in bridge if r["l"] >= 1 and _diag_counts(rec_ev[0]["name"], r)), None)
+        if first is not None:
+            total["rec_watch"] = (first["t"] - t_kill, first["m"])
+            back = next((r for r in bridge if r["t"] > first["t"] and r["d"] == first["d"]
+                         and "recorded by" in r["m"] and "interrupted" not in r["m"]), None)
+            total["rec_watch_ok_s"] = back["t"] - t_kill if back is not None else math.nan
     return base, rows, total, bag_notes
 
 
@@ -431,6 +452,13 @@ def format_table(base, rows, total, run, codes, bag_notes, wall_s):
                    f"{total.get('rec_tail_s', math.nan):.2f} s of sample time before the kill; the restarted "
                    f"recorder's bag ({os.path.basename(run.bags[-1])}) starts {total.get('rec_gap_s', math.nan):.2f} s "
                    f"after it.")
+    if "rec_watch" in total:
+        t, m = total["rec_watch"]
+        out.append(f"Recorder SIGKILL, the bridges' recording watch: first report {t:.2f} s after the kill "
+                   f"(\"{m}\"); OK again (\"recorded by\", the killed recorder gone from the graph) "
+                   f"{total.get('rec_watch_ok_s', math.nan):.2f} s after the kill.")
+    elif run.repair:
+        out.append("Recorder SIGKILL: no bridge reported it.")
     if "reload_s" in total:
         t = total["reload_s"]
         out.append("Fusion restart: " + (f"calibration_node reported the calibration loaded from the session file "

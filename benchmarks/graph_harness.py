@@ -437,6 +437,45 @@ def read_bag_indices(bags, rig, delay_s, segments):
     return recorded, ja, notes
 
 
+class HostClockWatch:
+    """Steps of the host's wall clock (``time.time``) against its monotonic clock, sampled
+    by a thread every ``period_s``: stamps and latencies are wall-clock figures, and the
+    simulated boards keep their deadlines on the wall clock, so a step (NTP, a resumed VM)
+    shows as a latency burst or a pause that is the host's, not the graph's. ``steps``:
+    [(wall s after the step, step s)], steps larger than ``threshold_s``."""
+
+    def __init__(self, threshold_s: float = 0.005, period_s: float = 0.05):
+        self.threshold_s, self.period_s = threshold_s, period_s
+        self.steps = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="host-clock-watch", daemon=True)
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def stop(self):
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+    def _run(self):
+        prev = time.time() - time.monotonic()
+        while not self._stop.wait(self.period_s):
+            off = time.time() - time.monotonic()
+            if abs(off - prev) > self.threshold_s:
+                self.steps.append((time.time(), off - prev))
+            prev = off
+
+    def describe(self, t0_wall: float) -> str:
+        """One line for a results table; times in s after ``t0_wall``."""
+        if not self.steps:
+            return f"host wall clock: no step larger than {self.threshold_s * 1e3:.0f} ms against the monotonic clock"
+        parts = ", ".join(f"{step:+.3f} s at {t - t0_wall:.0f} s" for t, step in self.steps[:10])
+        more = f" (+{len(self.steps) - 10} more)" if len(self.steps) > 10 else ""
+        return (f"host wall clock STEPPED {len(self.steps)} time(s) against the monotonic clock: {parts}{more}; "
+                "latencies around a step are the host's, not the graph's")
+
+
 class StreamRun:
     """The whole graph streaming (no fault) for ``walk_s`` after the protocol, measured.
 
@@ -461,6 +500,7 @@ class StreamRun:
         self.bag = os.path.join(workdir, "bag")
         self.ctl_path = os.path.join(workdir, "controller.jsonl")
         self.samples = []    # (wall s, {name: (rss MB, cpu s)})
+        self.clock = HostClockWatch()
 
     def _sample(self):
         pids = {"rig": os.getpid(), **{n: p.pid for n, p in self.procs.procs.items()}}
@@ -479,6 +519,7 @@ class StreamRun:
         time.sleep(1.0)
         self.rp.start()
         self.t_start = time.time()
+        self.clock.start()
         total = self.rp.source.n_samples / self.rate_hz
         next_sample = time.time()
         next_note = time.time() + 60.0
@@ -500,6 +541,7 @@ class StreamRun:
         self.t_end = time.time()
 
     def close(self):
+        self.clock.stop()
         codes = self.procs.stop_all(("controller", "fusion", "record"))
         self.rp.close()
         return codes

@@ -36,10 +36,13 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from graph_harness import cpu_s as _child_cpu_s, rss_mb as _rss_mb  # noqa: E402
+from graph_harness import HostClockWatch, cpu_s as _child_cpu_s, rss_mb as _rss_mb  # noqa: E402
 
 
-def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str):
+CLOCK_NOTES = []   # host wall-clock steps seen while a configuration ran (HostClockWatch)
+
+
+def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str, timeline: str = ""):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
@@ -78,6 +81,8 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str)
     ex.add_node(node)
     procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
              for c in cmds]
+    clock = HostClockWatch().start()
+    t_clock0 = time.time()
     protocol_s = 60.0  # bound on the calibration protocol (static, functional movements, still)
     deadline = time.monotonic() + protocol_s + walk_s + 45.0
     t_cpu0 = None
@@ -106,12 +111,18 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str)
         ex.shutdown()
         node.destroy_node()
         ctx.try_shutdown()
+        clock.stop()
+    if clock.steps:
+        CLOCK_NOTES.append(f"{n_imus} IMUs {rate:g} Hz {mode}: {clock.describe(t_clock0)}")
     valid = [(a, s) for a, s, ok in rx if ok]
     if len(valid) < 10:
         return {"valid": len(valid)}
     arrivals = np.array([a for a, _ in valid])
     stamps = np.array([s for _, s in valid])
     lat_ms = (arrivals - stamps) * 1e3
+    if timeline:
+        np.savetxt(timeline, np.column_stack([stamps, arrivals]), fmt="%.6f", delimiter=",",
+                   header="stamp_s,arrival_s", comments="")
     period = 1.0 / rate
     span = stamps.max() - stamps.min()
     expected = int(round(span / period)) + 1
@@ -128,6 +139,9 @@ def main() -> int:
     ap.add_argument("--modes", default="composed,stages,nodes")
     ap.add_argument("--executor", default="", help="events or single (default: the graph's own default)")
     ap.add_argument("--walk", type=float, default=15.0)
+    ap.add_argument("--timeline", default="", metavar="DIR",
+                    help="also write each configuration's valid instants (stamp, arrival, wall s) to "
+                         "DIR/latency_<imus>_<rate>_<mode>.csv, to see when the tail happens")
     args = ap.parse_args()
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     if args.executor:
@@ -136,7 +150,10 @@ def main() -> int:
     for n in [int(x) for x in args.imus.split(",")]:
         for rate in [float(x) for x in args.rates.split(",")]:
             for mode in args.modes.split(","):
-                r = run_config(n, rate, mode, args.walk, f"lat-{os.getpid()}-{n}-{int(rate)}-{mode}")
+                tl = os.path.join(args.timeline, f"latency_{n}_{int(rate)}_{mode}.csv") if args.timeline else ""
+                if tl:
+                    os.makedirs(args.timeline, exist_ok=True)
+                r = run_config(n, rate, mode, args.walk, f"lat-{os.getpid()}-{n}-{int(rate)}-{mode}", tl)
                 rows.append((n, rate, mode, r))
                 print(f"{n} IMUs {rate:g} Hz {mode}: {r}", file=sys.stderr, flush=True)
     print(f"\nexecutor: {os.environ.get('MARCHA_EXECUTOR') or 'events (default)'}")
@@ -148,6 +165,8 @@ def main() -> int:
             continue
         print(f"{n:4d} {rate:7g} {mode:>9s} {r['p50']:7.1f} {r['p99']:7.1f} {r['max']:7.1f} "
               f"{100 * r['dropped']:7.2f}% {r['cpu']:9.2f} {r['rss']:7.0f} {r['valid']:6d}")
+    for note in CLOCK_NOTES:
+        print(note)
     return 0
 
 

@@ -28,9 +28,9 @@ from ekf_fusion.filter import FILTER_PARAMETERS, EkfParameters, OrientationEkf, 
 from ekf_fusion.segment_frame import OrientationHistory, ReferenceLookup, SegmentFrame, covariances_in_segment
 from imu_driver import contract
 from imu_driver.imu_cdr import (ANGULAR_VELOCITY, ANGULAR_VELOCITY_COVARIANCE, LINEAR_ACCELERATION,
-                                LINEAR_ACCELERATION_COVARIANCE, decode_imu, imu_fields)
+                                LINEAR_ACCELERATION_COVARIANCE, decode_imu, encode_imu, imu_fields)
 from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, DiagnosticsPublisher, ParameterError,
-                                   declare, quaternion_msg_to_rotation, refuse_read_only_changes,
+                                   SerializedPublisher, declare, quaternion_msg_to_rotation, refuse_read_only_changes,
                                    stamp_to_ns, WarningThrottle)
 
 _STATUS_NAMES = SampleStatus.NAMES
@@ -87,13 +87,13 @@ class EkfNode(Node):
         self._last_rx_ns = None
         self._last_stamp_s = None
         self._reported = dict(self.ekf.counts)
-        self._out = None             # reused imu/data message (see _publish)
-        self._out_frame = None
+        self._out_frame = None       # the SegmentFrame the covariance cache was built for
         self._cov_cache = {}
         self._warn = WarningThrottle(self.get_logger())  # per status kind, 5 s
         self._local_listeners = []   # add_local_listener
 
-        self.pub = self.create_publisher(Imu, contract.TOPIC_IMU, IMU_QOS)
+        self.pub = SerializedPublisher(self.create_publisher(Imu, contract.TOPIC_IMU, IMU_QOS))
+        self._frame_id = self.segment.encode()   # imu/data's header.frame_id: the segment frame
         self.create_subscription(Imu, contract.TOPIC_IMU_RAW, self._on_imu, IMU_QOS, raw=True)
         self.create_subscription(TransformStamped, contract.TOPIC_CALIBRATION, self._on_calibration,
                                  CALIBRATION_QOS)
@@ -182,41 +182,35 @@ class EkfNode(Node):
 
     def _publish(self, sec: int, nanosec: int, raw_values, q_ekfworld_sensor, rate_sensor, accel) -> None:
         """``raw_values``: the input's 37 floats (:mod:`imu_driver.imu_cdr`); ``rate_sensor``:
-        bias-corrected angular rate (rad/s, sensor frame)."""
+        bias-corrected angular rate (rad/s, sensor frame).
+
+        The output is built as imu_cdr fields (plain floats, no message object): handed as
+        they are to in-process listeners, and serialized with ``imu_cdr.encode_imu`` for DDS
+        (``SerializedPublisher``: sent with the GIL released)."""
         frame = self.frame
-        out = self._out
-        if out is None or self._out_frame is not frame:
-            out = self._out = Imu()  # reused: publish() serialises it at once
-            out.header.frame_id = self.segment
+        if self._out_frame is not frame:
             self._out_frame = frame
             self._cov_cache = {}
-        stamp = out.header.stamp
-        stamp.sec, stamp.nanosec = sec, nanosec   # the input's sample time
-        w, x, y, z = q_ekfworld_sensor
-        o = out.orientation
-        o.w, o.x, o.y, o.z = frame.world_from_segment_values(w, x, y, z)
-        # Rz(−h) R(q) P_θθ R(q)ᵀ Rz(−h)ᵀ: attitude_covariance_world() rotated into world.
-        out.orientation_covariance = self.ekf.attitude_covariance_in(frame.correction_matrix)
-        v = out.angular_velocity
-        v.x, v.y, v.z = frame.vector_in_segment_values(*rate_sensor)
-        v = out.linear_acceleration
-        v.x, v.y, v.z = frame.vector_in_segment_values(*accel)
+        w, x, y, z = frame.world_from_segment_values(*q_ekfworld_sensor)
         r = frame.segment_from_sensor_matrix
-        out.angular_velocity_covariance = self._rotated_covariance_cached(
-            raw_values[ANGULAR_VELOCITY_COVARIANCE], r)
-        out.linear_acceleration_covariance = self._rotated_covariance_cached(
-            raw_values[LINEAR_ACCELERATION_COVARIANCE], r)
+        values = ((x, y, z, w)
+                  # Rz(−h) R(q) P_θθ R(q)ᵀ Rz(−h)ᵀ: attitude_covariance_world() rotated into world.
+                  + tuple(self.ekf.attitude_covariance_in(frame.correction_matrix).tolist())
+                  + frame.vector_in_segment_values(*rate_sensor)
+                  + self._rotated_covariance_cached(raw_values[ANGULAR_VELOCITY_COVARIANCE], r)
+                  + frame.vector_in_segment_values(*accel)
+                  + self._rotated_covariance_cached(raw_values[LINEAR_ACCELERATION_COVARIANCE], r))
         listeners = self._local_listeners
         if listeners:
             # Composed with its consumer (validation.graph): hand the sample over directly,
             # as rclcpp's intra-process delivery would, and use DDS only for the others.
-            fields = imu_fields(out)
+            fields = (sec, nanosec, self._frame_id, values)
             for deliver in listeners:
                 deliver(fields)
             if self.pub.get_subscription_count():
-                self.pub.publish(out)
+                self.pub.publish(encode_imu(sec, nanosec, self._frame_id, values))
         else:
-            self.pub.publish(out)
+            self.pub.publish(encode_imu(sec, nanosec, self._frame_id, values))
         self.published += 1
 
     def add_local_listener(self, deliver) -> None:
@@ -226,15 +220,15 @@ class EkfNode(Node):
         published whenever a DDS subscriber (recorder, another process) listens."""
         self._local_listeners.append(deliver)
 
-    def _rotated_covariance_cached(self, cov, r: np.ndarray) -> np.ndarray:
-        """:func:`segment_frame.covariances_in_segment` of one covariance (9 floats), memoised
-        on its values (they rarely change)."""
+    def _rotated_covariance_cached(self, cov, r: np.ndarray) -> tuple:
+        """:func:`segment_frame.covariances_in_segment` of one covariance (9 floats), as a
+        tuple of 9 floats, memoised on its values (they rarely change)."""
         cache = self._cov_cache
         hit = cache.get(cov)
         if hit is None:
             if len(cache) > 64:
                 cache.clear()
-            hit = cache[cov] = covariances_in_segment(np.asarray(cov, dtype=float), r)
+            hit = cache[cov] = tuple(covariances_in_segment(np.asarray(cov, dtype=float), r).tolist())
         return hit
 
     def _count_rate(self, t_s: float) -> None:

@@ -10,7 +10,9 @@ process, :class:`imu_driver.canbus.BusReader`) reads the bus with an acceptance
 filter for this board's ids plus SYNC, so several bridges share one bus; it assembles samples
 (:class:`imu_driver.bridge_core.BoardStream`), stamps them from the sample counter
 (drift-corrected, not the receive time) and publishes. A bus that fails is closed,
-reported and reopened with exponential back-off.
+reported and reopened with exponential back-off. The status also says whether the topic
+is recorded: who subscribes to ``imu/data_raw`` is read from the ROS graph and judged by
+:class:`imu_driver.recording_watch.RecordingWatch` (parameter ``recorder_nodes``).
 """
 from __future__ import annotations
 
@@ -20,14 +22,17 @@ import threading
 import time
 
 import can
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import Imu
 
 from imu_driver import canbus, contract
 from imu_driver.bridge_core import COUNTER_NAMES, BoardStream, release_shared_clock, shared_clock
 from imu_driver.firmware import marcha_codec as codec
-from imu_driver.ros_common import (IMU_QOS, DiagnosticsPublisher, ParameterError, WarningThrottle,
-                                   declare, ns_to_stamp, refuse_read_only_changes, run_node)
+from imu_driver.recording_watch import DEFAULT_RECORDER_NODES, OFF, WARN, RecordingWatch, node_fqn
+from imu_driver.imu_cdr import encode_imu
+from imu_driver.ros_common import (IMU_QOS, DiagnosticsPublisher, ParameterError, SerializedPublisher,
+                                   WarningThrottle, declare, refuse_read_only_changes, run_node)
 from imu_driver.sensor_calibration import CalibrationFileError, load_sensor_calibration
 
 # Counters whose increase within one diagnostics period makes the status WARN.
@@ -39,6 +44,9 @@ _WARN_COUNTERS = ("dropped_samples", "duplicates", "out_of_order", "malformed_fr
 _TIMESTAMP_MAX_AGE_S = 60.0
 _TIMESTAMP_MAX_AHEAD_S = 0.5
 _IMPLAUSIBLE_BEFORE_FALLBACK = 20
+# After a subscriber matched or left, the graph is re-read at each fault check for this
+# long: a new endpoint's node name resolves 0.5-3 s after the match (measured).
+_GRAPH_SETTLE_S = 5.0
 
 
 class CanBridgeNode(Node):
@@ -111,10 +119,23 @@ class CanBridgeNode(Node):
                                     read_only=True, min_value=0.01, max_value=10.0)
         self.reopen_max_s = declare(self, "reopen_backoff_max_s", 5.0, "Longest bus reopen delay, s (a shared bus reader keeps the first bridge's).",
                                     read_only=True, min_value=0.1, max_value=60.0)
+        recorder_nodes = declare(
+            self, "recorder_nodes", list(DEFAULT_RECORDER_NODES),
+            "Node names of recorders (a bare name matches in any namespace, '/ns/name' only that node): the "
+            "status says 'recorded by ...' while one subscribes to imu/data_raw and WARNs 'not recorded' once "
+            "one was seen and is gone (a killed recorder is noticed when its DDS lease expires, ~20 s). "
+            "[''] = no recording watch.", read_only=True)
+        require_recording = declare(self, "require_recording", False,
+                                    "Also WARN 'not recorded' while no recorder has subscribed yet.", read_only=True)
+        try:
+            self._recording = RecordingWatch([n for n in recorder_nodes if n], require_recording)
+        except ValueError as exc:
+            raise ParameterError(f"parameter 'recorder_nodes': {exc}") from None
         refuse_read_only_changes(self, ("board_id", "segment", "interface", "channel", "bitrate",
                                         "sensor_calibration_file", "timestamp_source", "compensate_filter_delay", "diagnostics_period_s",
                                         "share_sync_clock", "share_bus_reader", "fault_check_period_s",
-                                        "reopen_backoff_min_s", "reopen_backoff_max_s"))
+                                        "reopen_backoff_min_s", "reopen_backoff_max_s", "recorder_nodes",
+                                        "require_recording"))
 
         calibration = None
         if cal_file:
@@ -149,10 +170,16 @@ class CanBridgeNode(Node):
         self._reported_faults = frozenset()
         self._warn = WarningThrottle(self.get_logger())  # per kind of problem, 5 s
 
-        self.pub = self.create_publisher(Imu, contract.TOPIC_IMU_RAW, IMU_QOS)
-        self._out = Imu()
-        self._out.header.frame_id = self.frame_id
-        self._out.orientation_covariance[0] = -1.0  # sensor_msgs/Imu: no orientation estimate
+        # Recording watch (executor thread only): the graph is read once per diagnostics
+        # period, and at each fault check for a few seconds after a subscriber matched or left.
+        self._graph_poll_until = -1.0
+        self._recording_state = self._recording.update(time.monotonic(), ()).state
+        events = (PublisherEventCallbacks(matched=self._on_matched) if self._recording.enabled else None)
+        self.pub = self.create_publisher(Imu, contract.TOPIC_IMU_RAW, IMU_QOS, event_callbacks=events)
+        # imu/data_raw goes out as imu_cdr bytes, sent with the GIL released (the bus reader
+        # thread publishes while the executor works: see ros_common.SerializedPublisher).
+        self.raw_pub = SerializedPublisher(self.pub)
+        self._frame_id_bytes = self.frame_id.encode()
         self.diagnostics = DiagnosticsPublisher(self, hardware_id=f"marcha board {self.board_id}",
                                                 period_s=self.diagnostics_period_s)
         self.diagnostics.add_task(f"{self.segment} imu", self._diagnose)
@@ -167,7 +194,9 @@ class CanBridgeNode(Node):
             f"(frame {self.frame_id}) on {self.interface}:{self.channel} @ {self.bitrate} bit/s; expected "
             f"{self.expected_rate_hz:g} Hz; DLPF delay compensation {'on' if compensate else 'off'}; SYNC clock "
             f"{'shared by the bridges of this process on this bus' if share_clock else 'own'}; calibration: "
-            f"{calibration.source if calibration else 'none (nominal scale, datasheet tolerances in covariance)'}")
+            f"{calibration.source if calibration else 'none (nominal scale, datasheet tolerances in covariance)'}; "
+            f"recording watch: {', '.join(self._recording.recorder_nodes) or 'off'}"
+            f"{' (required)' if self._recording.enabled and require_recording else ''}")
 
     # --- receive thread ----------------------------------------------------------------
     def _filters(self):
@@ -229,25 +258,34 @@ class CanBridgeNode(Node):
             self._warn.warning(kind, text)
         if sample is None:
             return
-        # One message per bridge, refilled per sample: publish() serialises it at once, and
-        # a new Imu costs more than the rest of this path (only this thread touches it).
-        m = self._out
-        ns_to_stamp(int(round(sample.stamp_s * 1e9)), m.header.stamp)
+        # Plain floats straight into CDR (imu_cdr.encode_imu): building an Imu message cost
+        # more than the rest of this path. Orientation unknown: covariance[0] = -1 (sensor_msgs/Imu).
+        ns = int(round(sample.stamp_s * 1e9))
         a, g = sample.accel, sample.gyro
-        v = m.linear_acceleration
-        v.x, v.y, v.z = float(a[0]), float(a[1]), float(a[2])
-        v = m.angular_velocity
-        v.x, v.y, v.z = float(g[0]), float(g[1]), float(g[2])
         va, vg = sample.accel_var, sample.gyro_var
-        c = m.linear_acceleration_covariance
-        c[0], c[4], c[8] = float(va[0]), float(va[1]), float(va[2])
-        c = m.angular_velocity_covariance
-        c[0], c[4], c[8] = float(vg[0]), float(vg[1]), float(vg[2])
+        values = (0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                  float(g[0]), float(g[1]), float(g[2]),
+                  float(vg[0]), 0.0, 0.0, 0.0, float(vg[1]), 0.0, 0.0, 0.0, float(vg[2]),
+                  float(a[0]), float(a[1]), float(a[2]),
+                  float(va[0]), 0.0, 0.0, 0.0, float(va[1]), 0.0, 0.0, 0.0, float(va[2]))
         try:
-            self.pub.publish(m)
+            self.raw_pub.publish(encode_imu(ns // 1_000_000_000, ns % 1_000_000_000, self._frame_id_bytes, values))
         except Exception as exc:  # noqa: BLE001 - context shutting down while the thread runs
             if not self._stop.is_set() and self.context.ok():
                 self._warn.warning("publish", f"publish failed: {exc}")
+
+    # --- recording watch (executor thread) ---------------------------------------------------
+    def _on_matched(self, status):
+        """A subscriber matched or left ``imu/data_raw``: read the graph at each fault check
+        for a while (the event has no node names, and a new one's resolves late)."""
+        self._graph_poll_until = time.monotonic() + _GRAPH_SETTLE_S
+
+    def _check_recording(self, now_m):
+        """The recording verdict from the subscribers of ``imu/data_raw`` now."""
+        subs = () if not self._recording.enabled else [
+            (node_fqn(i.node_namespace, i.node_name), bytes(i.endpoint_gid))
+            for i in self.get_subscriptions_info_by_topic(self.pub.topic_name)]
+        return self._recording.update(now_m, subs)
 
     # --- diagnostics ------------------------------------------------------------------------
     def _faults_now(self, now_m, counters, bus_state):
@@ -276,6 +314,8 @@ class CanBridgeNode(Node):
         # not at the next diagnostics period.
         if self._faults_now(now_m, c, bus_state) - self._reported_faults:
             self.diagnostics.publish()
+        elif now_m < self._graph_poll_until and self._check_recording(now_m).state != self._recording_state:
+            self.diagnostics.publish()   # a recorder came or went: say so now
 
     def _recent(self, now_m, c, delta, dt):
         """(samples/s, samples, dropped) over the last ~1 s (fault-watch history), else over the
@@ -360,11 +400,20 @@ class CanBridgeNode(Node):
             problems_warn.append("waiting for the board's CONFIG/STATUS frame")
         if st.calibration is not None and not st.calibration_applied:
             problems_warn.append("calibration file not applicable to the board's ranges")
+        rec = self._check_recording(now_m)
+        if rec.state != self._recording_state and rec.level == WARN:
+            self.get_logger().warning(f"{self.pub.topic_name}: {rec.message}")
+        elif rec.state != self._recording_state:
+            self.get_logger().info(f"{self.pub.topic_name}: {rec.message}")
+        self._recording_state = rec.state
+        values.update(rec.values)
+        if rec.level == WARN:
+            problems_warn.append(rec.message)
         if problems_err:
             return D.ERROR, "; ".join(problems_err + problems_warn), values
         if problems_warn:
             return D.WARN, "; ".join(problems_warn), values
-        return D.OK, f"streaming {rate:.1f} Hz", values
+        return D.OK, f"streaming {rate:.1f} Hz" + (f", {rec.message}" if rec.state != OFF else ""), values
 
     def destroy_node(self):
         self._stop.set()

@@ -1,4 +1,5 @@
-"""``sensor_msgs/Imu`` straight from its serialized CDR bytes, for the per-sample paths.
+"""``sensor_msgs/Imu`` straight from its serialized CDR bytes, for the per-sample paths
+(and the encoders of the two messages the hot path publishes: ``Imu``, ``JointState``).
 
 Nodes that take an IMU stream at hundreds of samples per second per segment subscribe
 with ``raw=True`` and read the few fields they need from the bytes: rclpy's own
@@ -8,7 +9,10 @@ little-endian (XCDR1, encapsulation 0x0001), is read here; any other encoding (b
 endian, XCDR2), or bytes too short for their declared lengths, return ``None`` so the
 caller falls back to ``rclpy.serialization.deserialize_message`` (never a wrong value).
 
-No rclpy import: plain bytes in, floats out.
+No rclpy import: plain bytes in, floats out. The encoders write the same encoding, for
+:class:`imu_driver.ros_common.SerializedPublisher` (publishing bytes lets rcl send them
+with Python's GIL released; see its docstring); they are tested byte for byte against
+rclpy's serialiser.
 
 Layout after the 4-byte encapsulation header (offsets relative to its end, as CDR aligns):
 ``int32 sec, uint32 nanosec, uint32 len, char[len] frame_id (NUL included)``, padding to
@@ -67,3 +71,53 @@ def imu_fields(msg):
               + (w.x, w.y, w.z) + tuple(float(c) for c in msg.angular_velocity_covariance)
               + (a.x, a.y, a.z) + tuple(float(c) for c in msg.linear_acceleration_covariance))
     return msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id.encode(), values
+
+
+# --- encoders -------------------------------------------------------------------------------
+_ENCAPSULATION = b"\x00\x01\x00\x00"   # plain CDR, little endian, no options
+_U32 = struct.Struct("<I")
+
+
+def _string(b: bytes) -> bytes:
+    """A CDR string (length with the NUL, bytes, NUL), not padded."""
+    return _U32.pack(len(b) + 1) + b + b"\x00"
+
+
+def _pad(n: int, align: int) -> bytes:
+    return b"\x00" * (-n % align)
+
+
+def encode_imu(sec: int, nanosec: int, frame_id: bytes, values) -> bytes:
+    """Serialized ``sensor_msgs/Imu``: stamp, ``frame_id`` (bytes, no NUL) and the 37
+    float64 ``values`` in message order (the layout :func:`decode_imu` reads)."""
+    head = _HEAD.pack(sec, nanosec, len(frame_id) + 1) + frame_id + b"\x00"
+    return _ENCAPSULATION + head + _pad(len(head), 8) + _DOUBLES.pack(*values)
+
+
+def encode_string_sequence(strings) -> bytes:
+    """The CDR of a ``string[]`` whose start is 4-aligned (count, then each string padded to
+    4 before the next): a constant block, e.g. ``JointState.name``, can be encoded once."""
+    out = bytearray(_U32.pack(len(strings)))
+    for s in strings:
+        out += _pad(len(out), 4)
+        out += _string(s.encode("utf-8") if isinstance(s, str) else s)
+    return bytes(out)
+
+
+def encode_joint_state(sec: int, nanosec: int, frame_id: bytes, names_cdr: bytes,
+                       position=(), velocity=(), effort=()) -> bytes:
+    """Serialized ``sensor_msgs/JointState``. ``names_cdr``: the ``name`` field from
+    :func:`encode_string_sequence`; ``position`` / ``velocity`` / ``effort``: float
+    sequences (rad, rad/s, and whatever the publisher documents for effort)."""
+    body = bytearray(_HEAD.pack(sec, nanosec, len(frame_id) + 1))
+    body += frame_id
+    body += b"\x00"
+    body += _pad(len(body), 4)
+    body += names_cdr
+    for seq in (position, velocity, effort):
+        body += _pad(len(body), 4)
+        body += _U32.pack(len(seq))
+        if seq:
+            body += _pad(len(body), 8)
+            body += struct.pack(f"<{len(seq)}d", *seq)
+    return _ENCAPSULATION + bytes(body)

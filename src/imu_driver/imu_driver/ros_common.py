@@ -122,6 +122,98 @@ class WarningThrottle:
         return True
 
 
+class SerializedPublisher:
+    """Publishes already-serialized CDR bytes (:mod:`imu_driver.imu_cdr` encoders) on an
+    rclpy publisher, with Python's GIL released while the middleware sends them.
+
+    rclpy's ``publish`` holds the GIL for the whole send. To another process that send
+    wakes the reader (Fast DDS: a shared-memory push and a semaphore post), and on a busy
+    host the publishing thread can be descheduled right there, holding the GIL: every
+    other thread of a composed graph then waits (py-spy on 7 IMUs at 200 Hz composed: 47 %
+    of the GIL-holding time was inside ``publish``). Here the bytes go to rcl's public
+    ``rcl_publish_serialized_message`` through ctypes, which drops the GIL for the call;
+    the rclpy publisher stays the owner (QoS, graph, matched events, destruction).
+
+    If librcl cannot be reached this way (not loaded from a file, an API mismatch) it
+    publishes through rclpy's own serialized path, ``publisher.publish(bytes)`` (same
+    bytes on the wire, GIL held), and :attr:`releases_gil` says which is in use. The
+    environment variable ``MARCHA_SERIALIZED_PUBLISH=rclpy`` chooses that path on purpose
+    (to compare, or to rule this one out).
+    """
+
+    def __init__(self, publisher):
+        self.publisher = publisher
+        self._publish_serialized = _rcl_publish_serialized()
+        self.releases_gil = self._publish_serialized is not None
+
+    def publish(self, data: bytes) -> None:
+        call = self._publish_serialized
+        if call is None:
+            self.publisher.publish(data)
+            return
+        handle = self.publisher.handle
+        with handle:                              # not destroyed while rcl uses it
+            call(handle.pointer, data)
+
+    def get_subscription_count(self) -> int:
+        return self.publisher.get_subscription_count()
+
+
+_RCL_PUBLISH = []   # [callable or None], resolved once per process
+
+
+def _rcl_publish_serialized():
+    """``call(rcl_publisher_address, data)`` publishing ``data`` through librcl with the GIL
+    released, or ``None`` if librcl is not reachable through ctypes."""
+    if _RCL_PUBLISH:
+        return _RCL_PUBLISH[0]
+    call = None
+    if os.environ.get("MARCHA_SERIALIZED_PUBLISH", "") == "rclpy":
+        _RCL_PUBLISH.append(None)
+        return None
+    try:
+        import ctypes
+
+        # librcl as rclpy loaded it (wheels or /opt/ros): the same copy, found by path.
+        path = None
+        with open("/proc/self/maps") as maps:
+            for line in maps:
+                name = line.rsplit(None, 1)[-1]
+                if name.endswith("/librcl.so"):
+                    path = name
+                    break
+        if path is not None:
+            lib = ctypes.CDLL(path)      # CDLL (not PyDLL): calls release the GIL
+
+            class _Allocator(ctypes.Structure):     # rcutils_allocator_t
+                _fields_ = [("allocate", ctypes.c_void_p), ("deallocate", ctypes.c_void_p),
+                            ("reallocate", ctypes.c_void_p), ("zero_allocate", ctypes.c_void_p),
+                            ("state", ctypes.c_void_p)]
+
+            class _Bytes(ctypes.Structure):          # rcl_serialized_message_t (rcutils_uint8_array_t)
+                _fields_ = [("buffer", ctypes.c_char_p), ("buffer_length", ctypes.c_size_t),
+                            ("buffer_capacity", ctypes.c_size_t), ("allocator", _Allocator)]
+
+            fn = lib.rcl_publish_serialized_message
+            fn.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Bytes), ctypes.c_void_p]
+            fn.restype = ctypes.c_int
+            # rcl leaves its error state set on failure (rcutils, a dependency dlsym finds).
+            reset_error = getattr(lib, "rcutils_reset_error", None)
+            byref = ctypes.byref
+
+            def call(address, data):
+                n = len(data)
+                ret = fn(address, byref(_Bytes(data, n, n, _Allocator())), None)
+                if ret != 0:
+                    if reset_error is not None:
+                        reset_error()
+                    raise RuntimeError(f"rcl_publish_serialized_message failed (rcl_ret_t {ret})")
+    except (OSError, AttributeError, ImportError):
+        call = None
+    _RCL_PUBLISH.append(call)
+    return call
+
+
 def default_environment() -> None:
     """Keep DDS on loopback unless the user chose otherwise."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -217,7 +309,7 @@ def run_node(node_factory, args=None) -> int:
 
 
 __all__ = ["IMU_QOS", "CALIBRATION_QOS", "JOINT_ANGLES_QOS", "CONTROLLER_QOS", "DIAGNOSTICS_QOS",
-           "ParameterError", "stamp_to_ns", "ns_to_stamp", "declare", "refuse_read_only_changes",
+           "ParameterError", "SerializedPublisher", "stamp_to_ns", "ns_to_stamp", "declare", "refuse_read_only_changes",
            "default_environment", "WarningThrottle", "run_node", "make_executor", "spin_until_shutdown", "Parameter"]
 
 

@@ -65,3 +65,37 @@ def test_truncated_and_foreign_encodings_are_refused():
     # A frame_id length pointing past the end.
     bad = data[:12] + struct.pack("<I", 10_000) + data[16:]
     assert imu_cdr.decode_imu(bad) is None
+
+
+# --- encoders: what rclpy's own deserialiser (Fast CDR) reads back --------------------------
+texts = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=24)
+
+
+@settings(max_examples=300, deadline=None)
+@given(sec=st.integers(-2**31, 2**31 - 1), nanosec=st.integers(0, 2**32 - 1), frame_id=texts,
+       values=st.lists(floats, min_size=37, max_size=37))
+def test_encode_imu_is_read_back_by_rclpy(sec, nanosec, frame_id, values):
+    from rclpy.serialization import deserialize_message
+    data = imu_cdr.encode_imu(sec, nanosec, frame_id.encode(), values)
+    m = deserialize_message(data, Imu)
+    assert (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id) == (sec, nanosec, frame_id)
+    assert _same(imu_cdr.imu_fields(m)[3], values)
+    # And it is the layout the decoder reads (the EKF's output is the joint-angle node's input).
+    assert _same(imu_cdr.decode_imu(data)[3], values)
+
+
+@settings(max_examples=300, deadline=None)
+@given(sec=st.integers(-2**31, 2**31 - 1), nanosec=st.integers(0, 2**32 - 1), frame_id=texts,
+       names=st.lists(texts, max_size=12), position=st.lists(floats, max_size=12),
+       velocity=st.lists(floats, max_size=3), effort=st.lists(floats, max_size=12))
+def test_encode_joint_state_is_read_back_by_rclpy(sec, nanosec, frame_id, names, position, velocity, effort):
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+    data = imu_cdr.encode_joint_state(sec, nanosec, frame_id.encode(), imu_cdr.encode_string_sequence(names),
+                                      position, velocity, effort)
+    m = deserialize_message(data, JointState)
+    assert (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id) == (sec, nanosec, frame_id)
+    assert list(m.name) == names
+    assert _same(list(m.position), position)
+    assert _same(list(m.velocity), velocity)
+    assert _same(list(m.effort), effort)

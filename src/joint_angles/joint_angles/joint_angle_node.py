@@ -32,9 +32,10 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Imu, JointState
 
 from imu_driver.contract import RIGHT_LEG_SEGMENTS, TOPIC_IMU, TOPIC_JOINT_ANGLES
-from imu_driver.imu_cdr import ORIENTATION, ORIENTATION_COVARIANCE, decode_imu, imu_fields
+from imu_driver.imu_cdr import (ORIENTATION, ORIENTATION_COVARIANCE, decode_imu, encode_joint_state,
+                                encode_string_sequence, imu_fields)
 from imu_driver.ros_common import (IMU_QOS, JOINT_ANGLES_QOS, DiagnosticsPublisher, ParameterError,
-                                   WarningThrottle, declare, refuse_read_only_changes, run_node)
+                                   SerializedPublisher, WarningThrottle, declare, refuse_read_only_changes, run_node)
 from imu_driver.rotations import xyzw_to_wxyz
 
 from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
@@ -134,7 +135,8 @@ class JointAngleNode(Node):
         self._diag_dirty = False
         self._warn = WarningThrottle(self.get_logger())  # per (problem, segment), 5 s
 
-        self._pub = self.create_publisher(JointState, TOPIC_JOINT_ANGLES, JOINT_ANGLES_QOS)
+        self._pub = SerializedPublisher(self.create_publisher(JointState, TOPIC_JOINT_ANGLES, JOINT_ANGLES_QOS))
+        self._names_cdr = encode_string_sequence(self._names)
         # Only the incompatible-QoS event per subscription (a useful warning), not rclpy's
         # default set: every event handler is one more waitable the executor rebuilds its
         # wait set with on each wake-up, i.e. per message.
@@ -338,13 +340,9 @@ class JointAngleNode(Node):
                 worse = worse or status[0] > self._joint_status[name][0]
                 self._joint_status[name] = status
                 changed = True
-        msg = JointState()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec   # the input's header
-        msg.header.frame_id = frame_id.decode("utf-8", "replace")
-        msg.name = self._names
-        msg.position = positions
-        msg.effort = efforts
-        self._pub.publish(msg)
+        # The input's header; serialized here and sent with the GIL released
+        # (ros_common.SerializedPublisher): the same JointState on the wire.
+        self._pub.publish(encode_joint_state(sec, nanosec, frame_id, self._names_cdr, positions, (), efforts))
         self._published += 1
         if changed:
             self._diag_dirty = True
