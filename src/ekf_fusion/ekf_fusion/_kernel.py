@@ -100,7 +100,13 @@ S_REACQ_SUM = 203
 S_REACQ_SQ = 206
 S_RATE_POWER = 207   # smoothed |ω|² (rad/s)² over ~1 s: how fast the segment moved before a gap
 S_REACQ_PRIOR = 208  # linear-acceleration power (m/s²)² before the gap (S_HF_POWER then)
-STATE_SIZE = 209
+# Slow motion within the running rest window: the gyro low-passed at 1 Hz (3, rad/s), and its
+# window sums (3, rad/s) and sum of squared norms ((rad/s)²).
+S_REST_SLOW = 209
+S_REST_SLOW_SUM = 212
+S_REST_SLOW_SQ = 215
+S_REST_RAW_SQ = 216   # (rad/s)²: sum of |ω|² of the raw rate over the window (its white noise)
+STATE_SIZE = 217
 COUNT_NAMES = ("samples", "non_finite", "out_of_order", "gap", "gyro_saturated", "accel_saturated", "rest")
 
 _DEG = math.pi / 180.0
@@ -112,6 +118,13 @@ _INIT_BIAS_FLOOR_VAR = (0.05 * _DEG) ** 2
 _REST_EXTRA_VAR = (0.01 * _DEG) ** 2
 _NO_REST_TILT_VAR = (30.0 * _DEG) ** 2
 _SQRT2 = math.sqrt(2.0)
+# Postural sway is slower than ~1 Hz (quiet-stance sway power lies below ~1 Hz, Winter 1995;
+# physiological tremor is 8-12 Hz): faster motion averages out within a rest window, slower
+# motion can pass for bias. τ of the first-order low-pass that keeps the slow part (1 Hz).
+_SWAY_TAU_S = 1.0 / (2.0 * math.pi * 1.0)
+# Slow spread counted as motion only beyond 3x the white noise's share: a ~1 s window holds
+# ~T/τ ≈ 6 independent low-passed values, and χ²₆/6 > 3 happens in < 1 % of noise-only windows.
+_SWAY_NOISE_MARGIN = 3.0
 
 
 # --- quaternions on scalars (w,x,y,z, the core order of imu_driver.rotations) -------------
@@ -592,21 +605,68 @@ def correct_accel(s, p, dt, gx, gy, gz, ax, ay, az):
     apply_update(s, p, s00, s01, s02, s10, s11, s12, s20, s21, s22, e0, e1, e2)
 
 
+def rest_slow_update(s, dt, gx, gy, gz):
+    """The rate low-passed at 1 Hz and its sums over the running rest window (restarted with it),
+    from which :func:`correct_rest` sizes the slow motion within the window."""
+    if s[S_REST + 1] <= 1.0:
+        # a new window started with this sample: the low-pass starts settled on it
+        s[S_REST_SLOW] = gx
+        s[S_REST_SLOW + 1] = gy
+        s[S_REST_SLOW + 2] = gz
+        for i in range(5):
+            s[S_REST_SLOW_SUM + i] = 0.0   # the sums, the slow and the raw squares
+    else:
+        k = min(dt / _SWAY_TAU_S, 1.0)
+        s[S_REST_SLOW] += k * (gx - s[S_REST_SLOW])
+        s[S_REST_SLOW + 1] += k * (gy - s[S_REST_SLOW + 1])
+        s[S_REST_SLOW + 2] += k * (gz - s[S_REST_SLOW + 2])
+    wx, wy, wz = s[S_REST_SLOW], s[S_REST_SLOW + 1], s[S_REST_SLOW + 2]
+    s[S_REST_SLOW_SUM] += wx
+    s[S_REST_SLOW_SUM + 1] += wy
+    s[S_REST_SLOW_SUM + 2] += wz
+    s[S_REST_SLOW_SQ] += wx * wx + wy * wy + wz * wz
+    s[S_REST_RAW_SQ] += gx * gx + gy * gy + gz * gz
+
+
 def correct_rest(s, p, gx, gy, gz):
-    """Zero-rate update at rest: the gyro reads bias + white noise, H = [0, I]."""
+    """Zero-rate update at rest: the gyro reads bias + white noise (+ slow motion), H = [0, I];
+    R = var·I + c·(I − h hᵀ), h the vertical in the sensor frame (c: see below)."""
     rate = s[S_RATE] if s[S_RATE] > 0.0 else 100.0
     var = p[P_GYRO_ND2] * 0.5 * rate + _REST_EXTRA_VAR
+    # "Rest" is within bounds, not motionless: a standing subject sways (segments turn at
+    # 0.05-0.5 °/s below ~1 Hz) and leans before gait initiation. Such slow motion cannot be
+    # told from bias within the window, so it is carried as correlated over the window
+    # (white-equivalent variance 2·T·rate per sample, T = rest_min_duration_s): the bias learns
+    # it only as far as it averages out. Only on the horizontal axes, whose bias the
+    # accelerometer (trusted at rest) also observes, seeing the sway as the tilt it is; the
+    # vertical axis has no other source and keeps full weight. Its size: the spread of the
+    # 1 Hz low-passed rate over the window beyond what the window's own white noise leaves
+    # after that low-pass (a share k/(2−k), k = dt/τ, of the raw spread), so any gyro's noise
+    # level comes from its data; only what exceeds 3x that share counts (_SWAY_NOISE_MARGIN).
+    # A still table, or a hand-held sensor's tremor (8-12 Hz), leaves the update at full weight.
+    hx, hy, hz = up_in_sensor(s)
+    c = 0.0
+    n = s[S_REST + 1]
+    if n > 1.0:
+        rx, ry, rz = s[S_REST + 2] / n, s[S_REST + 3] / n, s[S_REST + 4] / n
+        raw = (s[S_REST_RAW_SQ] / n - (rx * rx + ry * ry + rz * rz)) / 3.0        # per axis, (rad/s)²
+        mx, my, mz = s[S_REST_SLOW_SUM] / n, s[S_REST_SLOW_SUM + 1] / n, s[S_REST_SLOW_SUM + 2] / n
+        k = min(1.0 / (rate * _SWAY_TAU_S), 1.0)
+        slow = ((s[S_REST_SLOW_SQ] / n - (mx * mx + my * my + mz * mz)) / 3.0
+                - _SWAY_NOISE_MARGIN * raw * k / (2.0 - k))
+        if slow > 0.0:
+            c = slow * 2.0 * p[P_REST_DURATION] * rate
     o = S_P
     # M = P Hᵀ = the last three columns of P, into the scratch area
     for i in range(6):
         s[W_M + 3 * i] = s[o + 6 * i + 3]
         s[W_M + 3 * i + 1] = s[o + 6 * i + 4]
         s[W_M + 3 * i + 2] = s[o + 6 * i + 5]
-    s00, s01, s02 = s[W_M + 9] + var, s[W_M + 10], s[W_M + 11]
-    s10, s11, s12 = s[W_M + 12], s[W_M + 13] + var, s[W_M + 14]
-    s20, s21, s22 = s[W_M + 15], s[W_M + 16], s[W_M + 17] + var
+    # S = H P Hᵀ + R, R = var·I + c·(I − h hᵀ)
+    s00, s01, s02 = s[W_M + 9] + var + c * (1.0 - hx * hx), s[W_M + 10] - c * hx * hy, s[W_M + 11] - c * hx * hz
+    s10, s11, s12 = s[W_M + 12] - c * hy * hx, s[W_M + 13] + var + c * (1.0 - hy * hy), s[W_M + 14] - c * hy * hz
+    s20, s21, s22 = s[W_M + 15] - c * hz * hx, s[W_M + 16] - c * hz * hy, s[W_M + 17] + var + c * (1.0 - hz * hz)
     solve3_rows(s, s00, s01, s02, s10, s11, s12, s20, s21, s22)
-    hx, hy, hz = up_in_sensor(s)
     project_heading(s, hx, hy, hz)
     apply_update(s, p, s00, s01, s02, s10, s11, s12, s20, s21, s22,
                  gx - s[S_B], gy - s[S_B + 1], gz - s[S_B + 2])
@@ -780,6 +840,7 @@ def step(s, p, t, gx, gy, gz, ax, ay, az):
         at_rest = rest_update(s, S_REST, dt, gx, gy, gz, ax, ay, az, p[P_REST_GD], p[P_REST_AD],
                               p[P_REST_DURATION], p[P_REST_MAX_RATE],
                               s[S_REST_CENTRE], s[S_REST_CENTRE + 1], s[S_REST_CENTRE + 2])
+        rest_slow_update(s, dt, gx, gy, gz)
     else:
         rest_reset(s, S_REST)
     s[S_AT_REST] = 1.0 if at_rest else 0.0
@@ -864,5 +925,5 @@ JIT_FUNCTIONS = ("qmul", "qrotvec", "qnormalise", "qmatrix", "up_in_sensor", "re
                  "rest_update", "lpf_design", "lpf_reset", "lpf_step", "predict", "inflate_after_gap",
                  "reacquire_start", "reacquire_step", "reacquire_tilt_var", "reacquire_finish",
                  "accel_variance", "solve3_rows", "project_heading", "apply_update", "correct_accel",
-                 "correct_rest", "condition_covariance", "track_rate", "initialise", "step", "step_values",
+                 "rest_slow_update", "correct_rest", "condition_covariance", "track_rate", "initialise", "step", "step_values",
                  "attitude_covariance_world", "rotated_attitude_covariance", "run_batch")

@@ -27,6 +27,16 @@ where the data demands it:
 * **Rest detection**: while gyro and accelerometer stay within small bounds of their
   mean for ``rest_min_duration_s``, the gyro reads its own bias: a zero-rate
   pseudo-measurement ``z = ω_meas, h = b`` makes all three bias axes observable.
+  "Rest" is within bounds, not motionless: a standing subject sways (0.05-0.5 °/s, below
+  ~1 Hz) and leans before gait initiation, motion a full-weight update learns as bias (a
+  simulated shank: 0.2 °/s on its pitch axis in the second before the first step, then
+  ~1° of slow tilt error all through the walk). The update's noise therefore carries the
+  window's *slow* motion, ``R = σ_w²·I + c·(I − h hᵀ)``: ``c`` the spread of the 1 Hz
+  low-passed rate over the window beyond 3x the share of the window's own white noise
+  that passes that low-pass, times ``2·T·rate`` (motion slower than the window is correlated
+  over it, T = ``rest_min_duration_s``), on the horizontal axes only (the accelerometer,
+  trusted at rest, observes their bias and sees the sway as tilt; the vertical axis has no
+  other source). A still table or hand tremor leaves it the plain zero-rate update.
 * **Bad input** never reaches the state: NaN/inf samples and out-of-order or repeated
   stamps are rejected (counted); a gap longer than ``max_dt_s`` is not integrated
   (the motion during it is unknown) but inflates the attitude covariance by the motion the
