@@ -265,6 +265,9 @@ def spin_until_shutdown(executor, context=None) -> None:
     # collection of a composed 7-IMU graph paused every callback for up to 86 ms.
     gc.collect()
     gc.freeze()
+    interval = os.environ.get("MARCHA_SWITCH_INTERVAL_S")
+    if interval:
+        sys.setswitchinterval(float(interval))
     context = context if context is not None else rclpy.utilities.get_default_context()
     spin_once = executor.spin_once
     while context.ok():  # once per callback: rclpy.ok() would look the context up each time
@@ -344,7 +347,9 @@ class DiagnosticsPublisher:
         self._node = node
         self._hardware_id = hardware_id
         self._tasks = []
-        self._pub = node.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
+        # Serialized here and sent with the GIL released (see SerializedPublisher): a
+        # composed graph's nodes publish here too, in the same thread as the hot path.
+        self._pub = SerializedPublisher(node.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS))
         self._timer = node.create_timer(period_s, self.publish)
 
     def add_task(self, name: str, fn) -> None:
@@ -363,4 +368,5 @@ class DiagnosticsPublisher:
             st.hardware_id = self._hardware_id
             st.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
             arr.status.append(st)
-        self._pub.publish(arr)
+        from rclpy.serialization import serialize_message
+        self._pub.publish(serialize_message(arr))
