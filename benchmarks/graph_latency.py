@@ -19,7 +19,10 @@ process and calibration + EKFs + joint angles in another. ``nodes``: every node 
 process as a lab starts them with ``ros2 run`` (calibration, one EKF per segment, joint angles),
 except the bridges, which share the rig's process (python-can's virtual bus only connects
 inside one process). Dropped = instants missing (no message, or a NaN angle) between the
-first and the last fully valid instant. CPU is the graph processes' user+system time per wall
+first and the last fully valid instant. Latency is given over every valid instant and, as
+"steady", from 1 s after the first one on: the first instants after the calibration is
+accepted carry what queued while it was computed (composed, that holds every node's
+executor for ~0.1-0.2 s), reported apart as the warm-up max. CPU is the graph processes' user+system time per wall
 second (in cores); memory is the sum of their resident set sizes at the end of the walk.
 ``--executor`` picks the executor of every graph process (``imu_driver.ros_common.make_executor``).
 """
@@ -40,6 +43,7 @@ from graph_harness import HostClockWatch, cpu_s as _child_cpu_s, rss_mb as _rss_
 
 
 CLOCK_NOTES = []   # host wall-clock steps seen while a configuration ran (HostClockWatch)
+WARM_UP_S = 1.0    # after the first valid instant: reported apart (see _steady)
 
 
 def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str, timeline: str = ""):
@@ -129,7 +133,20 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
     cpu = (cpu1 - cpu0) / (t_cpu1 - t_cpu0) if t_cpu0 is not None and t_cpu1 > t_cpu0 else math.nan
     return {"valid": len(valid), "expected": expected, "dropped": 1.0 - len(set(np.round(stamps / period))) / expected,
             "p50": float(np.percentile(lat_ms, 50)), "p99": float(np.percentile(lat_ms, 99)),
-            "max": float(lat_ms.max()), "cpu": cpu, "rss": rss}
+            "max": float(lat_ms.max()), "cpu": cpu, "rss": rss,
+            **_steady(stamps, lat_ms)}
+
+
+def _steady(stamps, lat_ms):
+    """Latency from WARM_UP_S after the first valid instant on (the graph streaming), and the
+    largest one before: the first instants after the calibration is accepted carry what
+    queued while it was computed (in the composed process it holds the executor)."""
+    steady = stamps >= stamps.min() + WARM_UP_S
+    if steady.sum() < 10:
+        return {}
+    return {"p50_steady": float(np.percentile(lat_ms[steady], 50)),
+            "p99_steady": float(np.percentile(lat_ms[steady], 99)), "max_steady": float(lat_ms[steady].max()),
+            "max_warm_up": float(lat_ms[~steady].max()) if (~steady).any() else math.nan}
 
 
 def main() -> int:
@@ -158,13 +175,18 @@ def main() -> int:
                 print(f"{n} IMUs {rate:g} Hz {mode}: {r}", file=sys.stderr, flush=True)
     print(f"\nexecutor: {os.environ.get('MARCHA_EXECUTOR') or 'events (default)'}")
     print(f"{'IMUs':>4s} {'rate Hz':>7s} {'mode':>9s} {'p50 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} "
+          f"{'| steady':>8s} {'p50':>6s} {'p99':>6s} {'max':>6s} {'| warm-up max':>13s} "
           f"{'dropped':>8s} {'CPU cores':>9s} {'RSS MB':>7s} {'valid':>6s}")
     for n, rate, mode, r in rows:
         if "p50" not in r:
             print(f"{n:4d} {rate:7g} {mode:>9s}   no valid angles arrived ({r['valid']})")
             continue
-        print(f"{n:4d} {rate:7g} {mode:>9s} {r['p50']:7.1f} {r['p99']:7.1f} {r['max']:7.1f} "
+        st = (f"{r['p50_steady']:6.1f} {r['p99_steady']:6.1f} {r['max_steady']:6.1f} {r['max_warm_up']:13.1f}"
+              if "p99_steady" in r else f"{'-':>6s} {'-':>6s} {'-':>6s} {'-':>13s}")
+        print(f"{n:4d} {rate:7g} {mode:>9s} {r['p50']:7.1f} {r['p99']:7.1f} {r['max']:7.1f} {'':8s} {st} "
               f"{100 * r['dropped']:7.2f}% {r['cpu']:9.2f} {r['rss']:7.0f} {r['valid']:6d}")
+    print(f"steady: from {WARM_UP_S:g} s after the first valid instant; warm-up: before it (the backlog "
+          "that queued while the calibration was computed).")
     for note in CLOCK_NOTES:
         print(note)
     return 0

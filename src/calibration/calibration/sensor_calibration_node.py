@@ -29,7 +29,7 @@ from imu_driver.ros_common import (CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, de
                                    refuse_read_only_changes, run_node, WarningThrottle)
 
 from .board_file import write_board_file
-from .sensor_model import (FACES, PositionStats, SensorCalibrationError, accept_gyro_correction, face_of,
+from .sensor_model import (FACES, PositionStats, SensorCalibrationError, face_of, fit_jointly,
                            fit_six_position)
 
 FACE_HINT = {
@@ -210,10 +210,13 @@ class SensorCalibrationNode(Node):
             self._set(f"position rejected: face {face} held {tilt:.1f}° off its axis (limit "
                       f"{self._max_tilt:g}°); lay the board flat and hold it again", "warning")
             return
-        self._positions[face] = PositionStats.from_samples(face, accel, gyro)
+        window = None
         if self._stream is not None:
             n = len(self._stream[0])
-            self._windows.append((n - len(self._stamps), n))
+            window = (n - len(self._stamps), n)
+            self._windows.append(window)
+        # The window ties the face to the kept stream: the joint fit integrates the turns between.
+        self._positions[face] = PositionStats.from_samples(face, accel, gyro, window=window)
         extra = "" if face == nxt else f" (asked for {nxt}; accepted {face} anyway)"
         self.get_logger().info(f"face {face} captured: tilt {tilt:.1f}°, |a| {np.linalg.norm(accel.mean(0)):.3f} "
                                f"m/s²{extra}")
@@ -237,7 +240,7 @@ class SensorCalibrationNode(Node):
             self._set("board id or ranges unknown (no bridge diagnostics seen): set -p board_id:=N "
                       "-p accel_range_g:=G -p gyro_range_dps:=D and restart", "error")
             return
-        gyro_fit = self._fit_gyro(fit)
+        fit, gyro_fit = self._fit_gyro(fit)
         path = os.path.join(self._output_dir, f"board_{board}.yaml")
         try:
             write_board_file(path, fit, board_id=board, accel_range_g=ranges[0], gyro_range_dps=ranges[1],
@@ -255,19 +258,20 @@ class SensorCalibrationNode(Node):
                   f"{r['accel_norm_rms_m_s2']:.4f} m/s² rms; written to {path}")
 
     def _fit_gyro(self, fit):
-        """Gyro scale/cross-axis correction from the turns between the accepted faces (sets
-        ``fit.gyro_correction`` when it holds); returns the fit's summary for the board file."""
+        """Accelerometer and gyro together from the faces and the turns between them
+        (:func:`sensor_model.fit_jointly`, the fit ``calibrate_board`` makes offline); returns
+        ``(fit, summary for the board file)``: the six-position ``fit`` with a nominal gyro
+        when the turns cannot be used (the summary says why)."""
         if self._stream is None or len(self._windows) < 2:
-            return {"used": False, "reason": "capture not kept"}
+            return fit, {"used": False, "reason": "capture not kept"}
         t, a, g = (np.asarray(x, dtype=float) for x in self._stream)
-        info = accept_gyro_correction(fit, t, a, g, self._windows)
+        joint, info = fit_jointly(t, a, g, list(self._positions.values()), g=self._gravity, initial=fit)
         if info["used"]:
-            self.get_logger().info(f"gyro scale/cross-axis correction from {info['turns']} turns: gravity direction "
-                                   f"residual {info['direction_residual_nominal_rms_deg']:.2f}° → "
-                                   f"{info['direction_residual_rms_deg']:.2f}° rms")
+            self.get_logger().info(f"accelerometer and gyro fitted jointly with {info['turns']} turns: gravity "
+                                   f"direction residual {info['direction_residual_rms_deg']:.2f}° rms")
         else:
             self.get_logger().warning(f"no gyro correction: {info['reason']}")
-        return info
+        return joint, info
 
     def _on_restart(self, request, response):
         self._restart()

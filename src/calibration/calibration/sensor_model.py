@@ -25,7 +25,10 @@ off it. Fits:
   two vertical readings per axis); with a perfect jig it uses all six readings.
 
 The gyro bias is the mean over all still samples (Earth rate, 7.3e-5 rad/s, ignored).
-Gyro scale cannot be observed from static positions and is left nominal.
+Gyro scale cannot be observed from static positions; :func:`fit_gyro_correction` fits it
+from the turns between them on top of a six-position fit, :func:`fit_jointly` (what
+:func:`calibrate_board` uses) fits the accelerometer, the gyro correction and the faces'
+placement tilts together, which separates tilts from cross-axis terms.
 """
 from __future__ import annotations
 
@@ -357,13 +360,154 @@ def accept_gyro_correction(fit: SensorFit, t, accel_nominal, gyro_nominal, windo
     return info
 
 
+def _perpendicular_axes(n):
+    """The two sensor axes perpendicular to the nominal face vector ``n`` (a tilt's components)."""
+    k = int(np.argmax(np.abs(n)))
+    e = np.eye(3)
+    return e[(k + 1) % 3], e[(k + 2) % 3]
+
+
+# Datasheet tolerances (MPU-6050 PS rev. 3.4: sensitivity ±3 %, cross-axis ±2 %, accelerometer
+# and gyro alike) read as two standard deviations: the prior of the joint fit's matrices.
+DATASHEET_SCALE_SD = 0.015
+DATASHEET_CROSS_AXIS_SD = 0.01
+# Error of one turn integrated from the gyro (direction of gravity after the turn): angle random
+# walk over a 3 s turn ~0.01°, bias change across it ~0.01°, and mostly the hand tremor sampled
+# at the output rate behind the DLPF (~0.1°); 0.2° leaves room for a faster operator.
+TURN_DIRECTION_SD_RAD = np.radians(0.2)
+# Face means are dithered by the noise, but not better than ~0.2 mg (quantisation of ±8 g is
+# 0.24 mg/LSB, DLPF-correlated samples, non-linearity).
+FACE_MEAN_FLOOR_M_S2 = 2e-3
+MIN_PLACEMENT_TILT_SD_RAD = np.radians(0.2)
+# A joint fit whose χ² exceeds this quantile is refused (1 in 1000 good recordings would be).
+CHI2_REFUSAL_QUANTILE = 0.999
+
+
+def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_S2, initial: SensorFit = None,
+                min_turns: int = 4, max_residual_deg: float = None) -> tuple:
+    """Accelerometer and gyro calibration in one maximum a posteriori fit of a six-position recording
+    whose positions are held by hand (placement tilts unknown) and turned between (the turns give
+    the gyro scale/cross-axis, after Fong et al. 2008 and Tedaldi et al. 2014).
+
+    Unknowns: accelerometer offset ``o`` (3) and matrix ``A`` (9), gyro correction ``K`` (9), and
+    the true gravity direction of every still position, i.e. its two tilt angles off the nominal
+    face (2 per face). Observations: the face means ``u_i = g·A·n_i + o`` (3 per face, standard
+    error of the mean from the samples); for every turn between consecutive positions, the
+    gravity direction of the first position turned by the gyro (integrated with ``K``, bias
+    interpolated between the still means) must be that of the next (2 each). Priors: the
+    datasheet's spread of ``A − I`` and ``K − I`` (:data:`DATASHEET_SCALE_SD`,
+    :data:`DATASHEET_CROSS_AXIS_SD`) and the placement scatter of the tilts (estimated from the
+    faces by :func:`fit_six_position`, at least 0.2°). Why: a tilt δ moves the reading of an
+    axis lying horizontal by g·δ, exactly like a cross-axis term, so the faces alone cannot tell
+    the two apart (18 readings, 24 unknowns); the turns tie the six directions together through
+    the gyro, and the gyro gets gravity directions that are not biased by the accelerometer's
+    unresolved cross-axis terms. A rotation common to both sensors stays unobservable (fixed by
+    the priors near the board's faces); the anatomical calibration absorbs it.
+
+    ``t`` (N,) s, ``accel_nominal``/``gyro_nominal`` (N, 3) m/s², rad/s of the one continuous
+    recording the ``positions`` (with their ``window``) come from; ``initial`` the
+    :func:`fit_six_position` result (computed if None: its checks refuse bad faces). Returns
+    ``(fit, info)``: ``info['used']`` False (and ``fit`` the six-position one, gyro nominal)
+    with a ``reason`` when fewer than ``min_turns`` turns are usable or the fit leaves the
+    turns more than ``max_residual_deg`` (default :data:`MAX_GYRO_FIT_RESIDUAL_DEG`) rms off.
+    ``info`` also holds the turn residuals and the standard errors (%, from the fit's
+    covariance) of the largest accelerometer cross-axis and gyro correction entries.
+    """
+    from scipy.optimize import least_squares
+    from scipy.stats import chi2
+    if max_residual_deg is None:
+        max_residual_deg = MAX_GYRO_FIT_RESIDUAL_DEG
+    if initial is None:
+        initial = fit_six_position(positions, g=g)
+    t = np.asarray(t, dtype=float)
+    accel_nominal, gyro_nominal = np.asarray(accel_nominal, float), np.asarray(gyro_nominal, float)
+    if any(p.window is None for p in positions):
+        return initial, {"used": False, "turns": 0, "reason": "positions without their window in the recording"}
+    pos = sorted(positions, key=lambda p: p.window[0])
+    m = len(pos)
+    u = np.array([p.accel_mean for p in pos])                                     # (m, 3)
+    sigma = np.sqrt(np.array([p.accel_std ** 2 / p.n for p in pos]) + FACE_MEAN_FLOOR_M_S2 ** 2)
+    n0 = np.array([face_vector(p.face) for p in pos])
+    perp = np.array([_perpendicular_axes(n) for n in n0])                          # (m, 2, 3)
+    dt_nom = float(np.median(np.diff(t)))
+    turns = []
+    for ia in range(m - 1):
+        (a0, a1), (b0, b1) = pos[ia].window, pos[ia + 1].window
+        i0, i1 = a1 - 1, b0 + 1
+        if i1 - i0 < 3 or np.any(np.diff(t[i0:i1]) > 1.5 * dt_nom):
+            continue                     # a gap: the turn cannot be integrated
+        ba, bb = gyro_nominal[a0:a1].mean(0), gyro_nominal[b0:b1].mean(0)
+        s = (t[i0:i1] - t[i0]) / (t[i1 - 1] - t[i0])
+        w = gyro_nominal[i0:i1] - (1.0 - s)[:, None] * ba - s[:, None] * bb
+        turns.append((ia, np.diff(t[i0:i1]), w))
+    info = {"method": "joint", "turns": len(turns), "used": len(turns) >= min_turns}
+    if not info["used"]:
+        info["reason"] = f"{len(turns)} usable turns between the faces"
+        return initial, info
+    tilt_sd = max(np.radians(initial.residuals.get("placement_tilt_rms_deg", 0.0)), MIN_PLACEMENT_TILT_SD_RAD)
+    prior_sd = np.where(np.eye(3, dtype=bool), DATASHEET_SCALE_SD, DATASHEET_CROSS_AXIS_SD).ravel()
+
+    def unpack(p):
+        tilts = p[21:].reshape(m, 2)
+        n = n0 + tilts[:, :1] * perp[:, 0] + tilts[:, 1:] * perp[:, 1]
+        return p[:3], np.eye(3) + p[3:12].reshape(3, 3), np.eye(3) + p[12:21].reshape(3, 3), \
+            n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    def turn_errors(k, n):
+        return [_integrated_turn(dt, w @ k.T).inv().apply(n[ia]) - n[ia + 1] for ia, dt, w in turns]
+
+    def residuals(p):
+        o, a, k, n = unpack(p)
+        return np.concatenate([((u - (g * n @ a.T + o)) / sigma).ravel(), p[3:12] / prior_sd,
+                               p[12:21] / prior_sd, p[21:] / tilt_sd,
+                               np.concatenate(turn_errors(k, n)) / TURN_DIRECTION_SD_RAD])
+
+    p0 = np.zeros(21 + 2 * m)
+    p0[:3] = initial.accel_offset_m_s2
+    p0[3:12] = (np.linalg.inv(initial.accel_correction) - np.eye(3)).ravel()
+    sol = least_squares(residuals, p0, method="lm")
+    o, a, k, n = unpack(sol.x)
+    turn_err = np.array(turn_errors(k, n))
+    info["direction_residual_rms_deg"] = float(np.degrees(np.sqrt(np.mean(np.sum(turn_err ** 2, 1)) / 2.0)))
+    info["face_residual_rms_m_s2"] = float(np.sqrt(np.mean((u - (g * n @ a.T + o)) ** 2)))
+    info["face_tilt_rms_deg"] = float(np.degrees(np.sqrt(np.mean(sol.x[21:] ** 2))))
+    info["chi2"] = float(2.0 * sol.cost)
+    # Consistency: the residuals are in units of their standard deviations and every prior term
+    # comes with its parameter, so the total is χ² with as many degrees of freedom as readings
+    # and turn constraints; a knock or an unseen gap during a turn shows as a far larger value.
+    n_obs = 3 * m + 2 * len(turns)
+    info["chi2_limit"] = float(chi2.ppf(CHI2_REFUSAL_QUANTILE, n_obs))
+    if info["direction_residual_rms_deg"] > max_residual_deg or info["chi2"] > info["chi2_limit"]:
+        info.update(used=False, reason=f"turns not explained ({info['direction_residual_rms_deg']:.2f}° rms, "
+                                       f"χ² {info['chi2']:.0f} > {info['chi2_limit']:.0f} for {n_obs} readings): "
+                                       f"handled with gaps or knocks")
+        return initial, info
+    # Standard errors from the Gauss-Newton covariance (residuals are in units of their SD).
+    cov = np.linalg.pinv(sol.jac.T @ sol.jac)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    off = ~np.eye(3, dtype=bool).ravel()
+    info["accel_cross_axis_se_max_pct"] = float(100 * se[3:12][off].max())
+    info["accel_scale_se_max_pct"] = float(100 * se[3:12][~off].max())
+    info["gyro_correction_se_max_pct"] = float(100 * se[12:21].max())
+    by_face = {p.face: p for p in positions}
+    fit = SensorFit(o, np.linalg.inv(a), _gyro_bias(by_face), "least-squares-joint", gyro_correction=k)
+    fit.residuals = _residuals(fit, by_face, g)
+    fit.residuals["placement_tilt_rms_deg"] = info["face_tilt_rms_deg"]
+    fit.residuals["accel_residual_std_m_s2"] = float(np.hypot(fit.residuals["accel_norm_rms_m_s2"],
+                                                              g * info["accel_cross_axis_se_max_pct"] / 100))
+    fit.residuals["cross_axis_max"] = float(np.max(np.abs((a - np.diag(np.diag(a)))) / np.diag(a)[None, :]))
+    return fit, info
+
+
 def calibrate_board(t, accel_nominal, gyro_nominal, rate_hz: float, g: float = GRAVITY_M_S2):
     """The once-per-board calibration from one continuous six-position recording at nominal
     scale (``t`` (N,) s, ``accel_nominal``/``gyro_nominal`` (N, 3)): the still faces
-    (:func:`positions_from_stream`), :func:`fit_six_position`, and the gyro correction from
-    the turns between them (:func:`accept_gyro_correction`). Returns ``(fit, positions,
-    gyro_fit_summary)``, what :func:`calibration.board_file.write_board_file` takes."""
+    (:func:`positions_from_stream`), :func:`fit_six_position` (which refuses bad faces), then
+    the accelerometer and gyro together from the faces and the turns between them
+    (:func:`fit_jointly`). When the turns cannot be used the six-position fit stands with a
+    nominal gyro scale. Returns ``(fit, positions, gyro_fit_summary)``, what
+    :func:`calibration.board_file.write_board_file` takes."""
     positions = positions_from_stream(accel_nominal, gyro_nominal, rate_hz)
-    fit = fit_six_position(positions, g=g)
-    gyro_fit = accept_gyro_correction(fit, t, accel_nominal, gyro_nominal, [p.window for p in positions])
+    initial = fit_six_position(positions, g=g)
+    fit, gyro_fit = fit_jointly(t, accel_nominal, gyro_nominal, positions, g=g, initial=initial)
     return fit, positions, gyro_fit

@@ -11,7 +11,7 @@ from std_msgs.msg import String
 
 from calibration.board_file import read_board_file
 from calibration.sensor_calibration_node import SensorCalibrationNode
-from calibration.sensor_model import (FACES, GRAVITY_M_S2, face_vector, fit_gyro_correction, fit_six_position,
+from calibration.sensor_model import (FACES, GRAVITY_M_S2, face_vector, fit_jointly, fit_six_position,
                                       positions_from_stream)
 from imu_driver.ros_common import CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, ns_to_stamp
 from imu_driver.rotations import Rotation
@@ -99,7 +99,8 @@ def test_guided_capture_writes_board_file(ros, tmp_path):
 
 def test_gyro_correction_from_the_turns_between_faces(ros, tmp_path):
     """A simulated board turned by hand between its faces: the node keeps the capture and
-    writes the gyro scale/cross-axis correction the core fits on the same samples."""
+    writes the accelerometer and gyro correction the offline core (``fit_jointly``, as
+    ``calibrate_board`` runs it) fits on the same samples."""
     model = Mpu6050Model(accel_range_g=8, gyro_range_dps=1000, seed=3)
     rec = model.simulate_six_position(seed=3, segment="thigh_r", seconds_per_face=3.5, handling_s=2.0)
     accel, gyro = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
@@ -108,10 +109,16 @@ def test_gyro_correction_from_the_turns_between_faces(ros, tmp_path):
     _, extra = read_board_file(str(tmp_path / "board_2.yaml"))
     assert extra["gyro_correction_fit"]["used"] is True and extra["gyro_correction_fit"]["turns"] == 5
     positions = positions_from_stream(accel, gyro, RATE, min_s=3.0)
-    fit = fit_six_position(positions, g=GRAVITY_M_S2)
-    k, _ = fit_gyro_correction(rec.t, fit.apply(accel, gyro)[0], gyro, [p.window for p in positions])
-    np.testing.assert_allclose(extra["gyro_correction"], k, atol=3e-3)
+    offline, info = fit_jointly(rec.t, accel, gyro, positions, g=GRAVITY_M_S2,
+                                initial=fit_six_position(positions, g=GRAVITY_M_S2))
+    assert info["used"]
+    k = offline.gyro_correction
+    # The node finds its still windows live (hold time, its own thresholds), the offline
+    # path with positions_from_stream: slightly different faces, so K agrees to ~0.3 %.
+    np.testing.assert_allclose(extra["gyro_correction"], k, atol=5e-3)
     assert not np.allclose(k, np.eye(3), atol=1e-3)
+    cal = load_sensor_calibration(str(tmp_path / "board_2.yaml"))
+    np.testing.assert_allclose(cal.accel_correction, offline.accel_correction, atol=2e-3)
 
 
 def test_badly_held_position_rejected_then_redone(ros, tmp_path):

@@ -4,7 +4,8 @@ import pytest
 
 from calibration.board_file import read_board_file, write_board_file
 from calibration.sensor_model import (FACES, GRAVITY_M_S2, PositionStats, SensorCalibrationError, face_of,
-                                      face_vector, fit_min_max, fit_six_position, positions_from_stream)
+                                      face_vector, fit_min_max, fit_six_position, positions_from_stream,
+                                      accept_gyro_correction, calibrate_board)
 from imu_driver.rotations import Rotation
 from imu_driver.sensor_calibration import load_sensor_calibration
 
@@ -133,3 +134,132 @@ def test_board_file_round_trip_through_the_bridge_loader(tmp_path):
     _, extra = read_board_file(path)
     assert extra["firmware_version"] == "1.2.0" and set(extra["faces"]) == set(FACES)
     assert extra["residuals"]["accel_norm_rms_m_s2"] < 0.01
+
+
+# ---------------------------------------------------------------- joint fit with the turns
+
+def _hand_recording(A, offset, Gm, bias, rng, tilt_deg=0.7, rate=100.0, still_s=4.0, turn_s=3.0,
+                    accel_noise=0.02, gyro_noise=0.001, knock_deg=0.0):
+    """A continuous six-position recording held by hand: each face tilted ~``tilt_deg`` (random
+    direction) and turned about a random heading, smooth constant-axis turns between the faces.
+    True board rates are the analytic rates of those turns; ``knock_deg`` adds an unseen jump of
+    the board's orientation (not in the gyro) in the middle of the third turn. Returns
+    ``(t, accel, gyro)`` as the bridge reads them without calibration (``A``, ``offset``,
+    ``Gm``, ``bias`` applied, white noise)."""
+    poses = []
+    for f in FACES:
+        base, _ = Rotation.align_vectors([[0, 0, 1]], [face_vector(f)])
+        tilt = Rotation.from_rotvec(np.radians(tilt_deg) * np.append(rng.normal(size=2) / np.sqrt(2), 0.0))
+        poses.append(Rotation.from_euler("z", rng.uniform(-np.pi, np.pi)) * tilt * base)
+    dt = 1.0 / rate
+    n_still, n_turn = int(still_s * rate), int(turn_s * rate)
+    quats, rates = [], []
+    for i, pose in enumerate(poses):
+        quats.append(np.repeat(pose.as_quat()[None], n_still, 0))
+        rates.append(np.zeros((n_still, 3)))
+        if i + 1 < len(poses):
+            rel = (pose.inv() * poses[i + 1]).as_rotvec()
+            u = np.arange(1, n_turn + 1) / (n_turn + 1)
+            s = u ** 3 * (10 + u * (-15 + 6 * u))                  # minimum-jerk profile
+            ds = 30 * u ** 2 * (1 - u) ** 2 / ((n_turn + 1) * dt)
+            turn = pose * Rotation.from_rotvec(np.outer(s, rel))
+            if knock_deg and i == 2:
+                jump = Rotation.from_rotvec(np.radians(knock_deg) * np.array([0.6, 0.8, 0.0]))
+                turn = Rotation.concatenate([turn[: n_turn // 2], turn[n_turn // 2:] * jump])
+                poses[i + 1] = poses[i + 1] * jump
+            quats.append(turn.as_quat())
+            rates.append(np.outer(ds, rel))                       # body rate of a constant-axis turn
+    board = Rotation.from_quat(np.vstack(quats))
+    w_true = np.vstack(rates)
+    t = np.arange(len(board)) * dt
+    a_true = board.inv().apply([0.0, 0.0, G])
+    accel = a_true @ A.T + offset + rng.normal(0, accel_noise, a_true.shape)
+    gyro = w_true @ Gm.T + bias + rng.normal(0, gyro_noise, w_true.shape)
+    return t, accel, gyro
+
+
+def _residual_errors(fit, A, Gm):
+    """(largest symmetric accelerometer cross-axis error, largest gyro matrix error), both in %."""
+    ea = fit.accel_correction @ A - np.eye(3)
+    eg = fit.gyro_correction @ Gm - np.eye(3)
+    off = ~np.eye(3, dtype=bool)
+    return 100 * np.abs(0.5 * (ea + ea.T)[off]).max(), 100 * np.abs(eg).max()
+
+
+def _sequential(t, accel, gyro, rate):
+    """The previous calibration: faces, then the gyro correction from the turns on top."""
+    positions = positions_from_stream(accel, gyro, rate)
+    fit = fit_six_position(positions)
+    info = accept_gyro_correction(fit, t, accel, gyro, [p.window for p in positions])
+    return fit, info
+
+
+def test_joint_fit_separates_cross_axis_terms_from_hand_held_tilts():
+    # A board with 1.5 % non-orthogonal axes and 1.5 % gyro errors, faces held ~0.7° off by hand:
+    # on the faces alone a tilt looks like a cross-axis term, the turns tell them apart.
+    errs_old, errs_new = [], []
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        A = np.diag(1 + rng.uniform(-0.02, 0.02, 3)) + 0.015 * np.array([[0, 1, -1], [1, 0, 1], [-1, 1, 0]])
+        Gm = np.diag(1 + rng.uniform(-0.015, 0.015, 3)) + rng.uniform(-0.01, 0.01, (3, 3)) * ~np.eye(3, dtype=bool)
+        offset, bias = rng.uniform(-0.4, 0.4, 3), rng.uniform(-0.05, 0.05, 3)
+        t, accel, gyro = _hand_recording(A, offset, Gm, bias, rng)
+        old, _ = _sequential(t, accel, gyro, 100.0)
+        new, _, info = calibrate_board(t, accel, gyro, 100.0)
+        assert info["used"] and new.method == "least-squares-joint"
+        assert info["direction_residual_rms_deg"] < 0.2
+        np.testing.assert_allclose(new.accel_offset_m_s2, offset, atol=3e-3)   # 0.3 mg
+        np.testing.assert_allclose(np.diag(np.linalg.inv(new.accel_correction)), np.diag(A), atol=5e-4)
+        errs_old.append(_residual_errors(old, A, Gm))
+        errs_new.append(_residual_errors(new, A, Gm))
+    errs_old, errs_new = np.array(errs_old), np.array(errs_new)
+    # Symmetric cross-axis (non-orthogonality) and gyro matrix: the joint fit leaves clearly less
+    # on average over the boards (not on every one: 1.5 % terms are beyond the datasheet prior
+    # and the shrinkage keeps part of them), and the worst gyro error drops.
+    assert errs_new[:, 0].mean() < 0.8 * errs_old[:, 0].mean()
+    assert errs_new[:, 1].mean() < 0.8 * errs_old[:, 1].mean()
+    assert errs_new[:, 1].max() < errs_old[:, 1].max()
+
+
+def test_joint_fit_exact_on_perfect_jig_with_exact_gyro():
+    # Faces exactly on their axes, no noise, exact gyro: the offset, scale and cross-axis terms
+    # (those the faces observe) come back exactly, and the gyro correction stays the identity.
+    rng = np.random.default_rng(7)
+    A, offset, _ = _board(rng, misalign=0.01)
+    t, accel, gyro = _hand_recording(A, offset, np.eye(3), np.zeros(3), rng, tilt_deg=0.0, accel_noise=0.0,
+                                     gyro_noise=0.0)
+    fit, _, info = calibrate_board(t, accel, gyro, 100.0)
+    assert info["used"]
+    np.testing.assert_allclose(fit.accel_offset_m_s2, offset, atol=1e-3)
+    np.testing.assert_allclose(np.linalg.inv(fit.accel_correction), A, atol=1e-3)
+    np.testing.assert_allclose(fit.gyro_correction, np.eye(3), atol=2e-3)
+    assert info["accel_cross_axis_se_max_pct"] > 0.0 and info["gyro_correction_se_max_pct"] > 0.0
+
+
+def test_joint_fit_refuses_knocked_or_gapped_turns_and_keeps_the_faces():
+    rng = np.random.default_rng(8)
+    A, offset, bias = _board(rng, misalign=0.01)
+    # The board knocked 8° during a turn (not in the gyro): the turns no longer agree with the faces.
+    t, accel, gyro = _hand_recording(A, offset, np.eye(3), bias * 0.1, rng, knock_deg=8.0)
+    fit, positions, info = calibrate_board(t, accel, gyro, 100.0)
+    assert not info["used"] and "turns not explained" in info["reason"]
+    np.testing.assert_array_equal(fit.gyro_correction, np.eye(3))
+    assert fit.method.startswith("least-squares-") and fit.method != "least-squares-joint"
+    # Samples lost in the middle of two of the five turns: three usable turns (< 4), faces kept.
+    t, accel, gyro = _hand_recording(A, offset, np.eye(3), bias * 0.1, rng)
+    t = t.copy()
+    for turn in (0, 1):
+        t[(turn + 1) * 400 + turn * 300 + 150:] += 0.5
+    fit, _, info = calibrate_board(t, accel, gyro, 100.0)
+    assert info["used"] is False and info["turns"] == 3 and "3 usable turns" in info["reason"]
+    np.testing.assert_array_equal(fit.gyro_correction, np.eye(3))
+    np.testing.assert_allclose(fit.accel_offset_m_s2, offset, atol=0.05)
+
+
+def test_calibrate_board_refuses_a_recording_with_a_face_missing():
+    rng = np.random.default_rng(10)
+    A, offset, bias = _board(rng)
+    t, accel, gyro = _hand_recording(A, offset, np.eye(3), bias * 0.1, rng)
+    cut = t < 33.0                         # stops before the last face (y_down)
+    with pytest.raises(SensorCalibrationError, match="faces missing: y_down"):
+        calibrate_board(t[cut], accel[cut], gyro[cut], 100.0)

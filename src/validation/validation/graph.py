@@ -222,6 +222,11 @@ def main(args=None) -> None:
     cfg.sim_real_time_factor, cfg.ground_truth_csv, cfg.wait_subscribers = (
         ns.real_time_factor, ns.ground_truth, ns.wait_subscribers)
     default_environment()
+    if len(cfg.stages) > 1:
+        # Several stages share this process's GIL with the bus reader (and the simulated
+        # boards): a thread waiting for it waits up to the switch interval, 5 ms by default.
+        # 1 ms cut the composed 7-IMU, 200 Hz steady p99 from 6.1-7.7 to 4.9-6.3 ms.
+        os.environ.setdefault("MARCHA_SWITCH_INTERVAL_S", "0.001")
     rclpy.init(args=argv)
     nodes = {}
     code = 0
