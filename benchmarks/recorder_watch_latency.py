@@ -24,23 +24,9 @@ import sys
 import time
 import uuid
 
-_RECORDER = """
-import rclpy
-from rclpy.executors import ExternalShutdownException
-from rclpy.node import Node
-from sensor_msgs.msg import Imu
-from imu_driver.ros_common import IMU_QOS
-rclpy.init()
-node = Node("recorder")
-node.create_subscription(Imu, "/pelvis/imu/data_raw", lambda m: None, IMU_QOS)
-try:
-    rclpy.spin(node)
-except (KeyboardInterrupt, ExternalShutdownException):
-    pass
-finally:
-    node.destroy_node()
-    rclpy.try_shutdown()
-"""
+from imu_driver.testing import RECORDER_STAND_IN
+
+_RECORDER = RECORDER_STAND_IN
 
 
 def main() -> int:

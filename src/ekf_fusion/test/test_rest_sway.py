@@ -76,18 +76,24 @@ def test_vertical_bias_keeps_full_weight_while_swaying():
     assert err_z < 0.06, err_z
 
 
-def test_still_table_keeps_full_weight_on_every_axis():
-    # No motion: the window's spread is the white noise, the update is the plain zero-rate one
-    # and a bias the filter was not told about is learned on all axes within seconds.
-    true_bias = np.radians([0.4, -0.3, 0.2])
-    t, gyro, accel, _, _ = standing_subject(0.0, 0.1, np.degrees(true_bias), still_s=4.0, sway_s=0.0)
+def _bias_error_after_rest(t, gyro, accel, true_bias):
+    """|learned − true| gyro bias (°/s, per axis) after the filter ran through the samples,
+    started level with no bias and 1° / 0.5 °/s of uncertainty; it must be at rest then."""
     ekf = OrientationEkf(EkfParameters())
     p0 = np.diag([math.radians(1.0) ** 2] * 3 + [math.radians(0.5) ** 2] * 3)
     ekf.start_from([1.0, 0.0, 0.0, 0.0], np.zeros(3), p0)
     for i in range(len(t)):
         ekf.update(t[i], gyro[i], accel[i])
     assert ekf.at_rest
-    err = np.degrees(np.abs(ekf.bias - true_bias))
+    return np.degrees(np.abs(ekf.bias - true_bias))
+
+
+def test_still_table_keeps_full_weight_on_every_axis():
+    # No motion: the window's spread is the white noise, the update is the plain zero-rate one
+    # and a bias the filter was not told about is learned on all axes within seconds.
+    true_bias = np.radians([0.4, -0.3, 0.2])
+    t, gyro, accel, _, _ = standing_subject(0.0, 0.1, np.degrees(true_bias), still_s=4.0, sway_s=0.0)
+    err = _bias_error_after_rest(t, gyro, accel, true_bias)
     assert np.all(err < 0.03), err
 
 
@@ -102,11 +108,5 @@ def test_hand_tremor_is_no_slow_motion():
     angle = np.concatenate([[0.0], np.cumsum(tremor[1:] / RATE)])
     accel = Rotation.from_rotvec(np.outer(angle, [0.0, 1.0, 0.0])).inv().apply([0.0, 0.0, G]) \
         + (accel - [0.0, 0.0, G])
-    ekf = OrientationEkf(EkfParameters())
-    p0 = np.diag([math.radians(1.0) ** 2] * 3 + [math.radians(0.5) ** 2] * 3)
-    ekf.start_from([1.0, 0.0, 0.0, 0.0], np.zeros(3), p0)
-    for i in range(len(t)):
-        ekf.update(t[i], gyro[i], accel[i])
-    assert ekf.at_rest
-    err = np.degrees(np.abs(ekf.bias - true_bias))
+    err = _bias_error_after_rest(t, gyro, accel, true_bias)
     assert np.all(err < 0.03), err

@@ -63,3 +63,25 @@ def spin_until(executor, condition, timeout_s: float, step_s: float = 0.02) -> b
     while time.monotonic() < deadline and not condition():
         executor.spin_once(timeout_sec=step_s)
     return bool(condition())
+
+
+# A recorder stand-in for the recording watch: a node named ``recorder`` subscribing to
+# /pelvis/imu/data_raw, run with ``python -c`` in its own process (its own DDS participant,
+# as ``validation record`` or ``ros2 bag record``).
+RECORDER_STAND_IN = """
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import Imu
+from imu_driver.ros_common import IMU_QOS
+rclpy.init()
+node = Node("recorder")
+node.create_subscription(Imu, "/pelvis/imu/data_raw", lambda m: None, IMU_QOS)
+try:
+    rclpy.spin(node)
+except (KeyboardInterrupt, ExternalShutdownException):
+    pass
+finally:
+    node.destroy_node()
+    rclpy.try_shutdown()
+"""

@@ -16,29 +16,13 @@ from rclpy.parameter import Parameter
 from imu_driver.can_bridge_node import CanBridgeNode
 from imu_driver.ros_common import DIAGNOSTICS_QOS, ParameterError
 from imu_driver.simulated_rig import SimulatedRig, synthetic_source
-from imu_driver.testing import ros_graph, spin_until
+from imu_driver.testing import RECORDER_STAND_IN, ros_graph, spin_until
 
 ros = pytest.fixture(ros_graph)
 
 # A recorder stand-in: a node named `recorder` subscribing to the bridge's topic, in its
 # own process (its own DDS participant, as `validation record` or `ros2 bag record`).
-_RECORDER = """
-import rclpy, sys
-from rclpy.executors import ExternalShutdownException
-from rclpy.node import Node
-from sensor_msgs.msg import Imu
-from imu_driver.ros_common import IMU_QOS
-rclpy.init()
-node = Node("recorder")
-node.create_subscription(Imu, "/pelvis/imu/data_raw", lambda m: None, IMU_QOS)
-try:
-    rclpy.spin(node)
-except (KeyboardInterrupt, ExternalShutdownException):
-    pass
-finally:
-    node.destroy_node()
-    rclpy.try_shutdown()
-"""
+_RECORDER = RECORDER_STAND_IN
 
 
 def _start_recorder():
