@@ -240,7 +240,7 @@ class SensorCalibrationNode(Node):
             self._set("board id or ranges unknown (no bridge diagnostics seen): set -p board_id:=N "
                       "-p accel_range_g:=G -p gyro_range_dps:=D and restart", "error")
             return
-        fit, gyro_fit = self._fit_gyro(fit)
+        fit, gyro_fit = self._fit_jointly(fit)
         path = os.path.join(self._output_dir, f"board_{board}.yaml")
         try:
             write_board_file(path, fit, board_id=board, accel_range_g=ranges[0], gyro_range_dps=ranges[1],
@@ -257,7 +257,7 @@ class SensorCalibrationNode(Node):
                   f"{np.round(fit.gyro_bias_rad_s, 4).tolist()} rad/s, |a| residual "
                   f"{r['accel_norm_rms_m_s2']:.4f} m/s² rms; written to {path}")
 
-    def _fit_gyro(self, fit):
+    def _fit_jointly(self, fit):
         """Accelerometer and gyro together from the faces and the turns between them
         (:func:`sensor_model.fit_jointly`, the fit ``calibrate_board`` makes offline); returns
         ``(fit, summary for the board file)``: the six-position ``fit`` with a nominal gyro

@@ -343,23 +343,6 @@ def fit_gyro_correction(t, accel_cal, gyro_nominal, windows, prior_sd: float = 0
 MAX_GYRO_FIT_RESIDUAL_DEG = 2.0
 
 
-def accept_gyro_correction(fit: SensorFit, t, accel_nominal, gyro_nominal, windows,
-                           max_residual_deg: float = MAX_GYRO_FIT_RESIDUAL_DEG) -> dict:
-    """:func:`fit_gyro_correction` on one six-position capture (nominal-scale samples, the
-    still ``windows``) with its acceptance check; sets ``fit.gyro_correction`` only when it
-    holds. Returns the fit's summary (``used``, ``turns``, residuals, ``reason`` if unused),
-    as written to the board file."""
-    k, info = fit_gyro_correction(t, fit.apply(accel_nominal, gyro_nominal)[0], gyro_nominal, windows)
-    if info["used"] and info["direction_residual_rms_deg"] > max_residual_deg:
-        info.update(used=False, reason=f"turns not explained ({info['direction_residual_rms_deg']:.2f}° rms > "
-                                       f"{max_residual_deg}°): handled with gaps or knocks")
-    elif not info["used"]:
-        info["reason"] = f"{info['turns']} usable turns between the faces"
-    if info["used"]:
-        fit.gyro_correction = k
-    return info
-
-
 def _perpendicular_axes(n):
     """The two sensor axes perpendicular to the nominal face vector ``n`` (a tilt's components)."""
     k = int(np.argmax(np.abs(n)))

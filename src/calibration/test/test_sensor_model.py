@@ -4,12 +4,30 @@ import pytest
 
 from calibration.board_file import read_board_file, write_board_file
 from calibration.sensor_model import (FACES, GRAVITY_M_S2, PositionStats, SensorCalibrationError, face_of,
-                                      face_vector, fit_min_max, fit_six_position, positions_from_stream,
-                                      accept_gyro_correction, calibrate_board)
+                                      face_vector, fit_gyro_correction, fit_min_max, fit_six_position,
+                                      positions_from_stream, calibrate_board, MAX_GYRO_FIT_RESIDUAL_DEG, SensorFit)
 from imu_driver.rotations import Rotation
 from imu_driver.sensor_calibration import load_sensor_calibration
 
 G = GRAVITY_M_S2
+
+
+def _sequential_gyro_correction(fit: SensorFit, t, accel_nominal, gyro_nominal, windows,
+                           max_residual_deg: float = MAX_GYRO_FIT_RESIDUAL_DEG) -> dict:
+    """The previous calibration's gyro step, kept as the baseline the joint fit must beat:
+    :func:`fit_gyro_correction` on one six-position capture (nominal-scale samples, the
+    still ``windows``) with its acceptance check; sets ``fit.gyro_correction`` only when it
+    holds. Returns the fit's summary (``used``, ``turns``, residuals, ``reason`` if unused),
+    as written to the board file."""
+    k, info = fit_gyro_correction(t, fit.apply(accel_nominal, gyro_nominal)[0], gyro_nominal, windows)
+    if info["used"] and info["direction_residual_rms_deg"] > max_residual_deg:
+        info.update(used=False, reason=f"turns not explained ({info['direction_residual_rms_deg']:.2f}° rms > "
+                                       f"{max_residual_deg}°): handled with gaps or knocks")
+    elif not info["used"]:
+        info["reason"] = f"{info['turns']} usable turns between the faces"
+    if info["used"]:
+        fit.gyro_correction = k
+    return info
 
 
 def _board(rng, misalign=0.02):
@@ -190,7 +208,7 @@ def _sequential(t, accel, gyro, rate):
     """The previous calibration: faces, then the gyro correction from the turns on top."""
     positions = positions_from_stream(accel, gyro, rate)
     fit = fit_six_position(positions)
-    info = accept_gyro_correction(fit, t, accel, gyro, [p.window for p in positions])
+    info = _sequential_gyro_correction(fit, t, accel, gyro, [p.window for p in positions])
     return fit, info
 
 

@@ -21,6 +21,7 @@ import sys
 import time
 
 from rclpy.parameter import Parameter
+from rclpy.serialization import serialize_message
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 
@@ -368,5 +369,4 @@ class DiagnosticsPublisher:
             st.hardware_id = self._hardware_id
             st.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
             arr.status.append(st)
-        from rclpy.serialization import serialize_message
         self._pub.publish(serialize_message(arr))
