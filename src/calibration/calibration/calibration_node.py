@@ -10,12 +10,22 @@ time of the middle of the static window. Progress and refusals go to
 ``calibration/status`` (std_msgs/String, JSON) and ``/diagnostics``. With
 ``session_file`` set, a passing calibration is written there and re-published on
 the next start without a new protocol.
+
+The automatic scan and the solve run on one worker thread, on a snapshot of the buffers:
+composed with the bridges and EKFs in one process, a solve of 0.1-0.3 s on the executor
+would hold every other node's callbacks (the graph's start-up latency burst). A 20 ms timer,
+running only while a scan is in flight, hands the result back to the executor (the
+EventsExecutor has no guard conditions); every state change happens there.
 """
 from __future__ import annotations
 
 import json
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+from array import array
 
 import numpy as np
 from geometry_msgs.msg import TransformStamped
@@ -47,10 +57,18 @@ MODES = ("automatic", "manual")
 NO_STATIC_KEEP_S = 30.0
 # A sensor whose newest sample is this much older than the newest of any sensor is silent.
 SILENT_S = 2.0
+# How often (s) the executor looks for the worker's scan result while one is in flight.
+SCAN_POLL_S = 0.02
 
 
 class _SensorBuffer:
-    """Raw samples of one segment: stamps (ns) and SI values, plus counters for reporting."""
+    """Raw samples of one segment: stamps (ns) and SI values, plus counters for reporting.
+
+    Flat typed arrays, not lists of tuples: minutes of samples from seven sensors are
+    ~10⁶ Python objects whose deallocation alone (at acceptance, at every trim) held the
+    composed graph's executor for ~40 ms; an array is one block to copy and to free.
+    ``gyro``/``accel`` hold x, y, z per sample in a row (reshape to (N, 3)).
+    """
 
     def __init__(self):
         self.clear()
@@ -58,12 +76,71 @@ class _SensorBuffer:
         self.nonfinite = 0
 
     def clear(self):
-        self.stamps, self.gyro, self.accel = [], [], []
+        self.stamps, self.gyro, self.accel = array("q"), array("d"), array("d")
+
+    def append(self, ns, gyro, accel):
+        self.stamps.append(ns)
+        self.gyro.extend(gyro)
+        self.accel.extend(accel)
+
+    def snapshot(self):
+        """(stamps (N,) int64, gyro (N, 3), accel (N, 3)) copies, safe to hand to another thread."""
+        return (np.frombuffer(self.stamps, dtype=np.int64).copy(),
+                np.frombuffer(self.gyro, dtype=float).reshape(-1, 3).copy(),
+                np.frombuffer(self.accel, dtype=float).reshape(-1, 3).copy())
 
     def trim_before(self, ns):
-        k = int(np.searchsorted(np.asarray(self.stamps, dtype=np.int64), ns))
+        k = int(np.searchsorted(np.frombuffer(self.stamps, dtype=np.int64), ns))
         if k:
-            del self.stamps[:k], self.gyro[:k], self.accel[:k]
+            del self.stamps[:k], self.gyro[:3 * k], self.accel[:3 * k]
+
+
+@dataclass
+class _ScanOutcome:
+    """What one worker scan found (built off the executor, applied on it)."""
+
+    generation: int
+    message: str = ""                     # set when the scan could not run
+    stamps: np.ndarray = None
+    t: np.ndarray = None
+    found: dict = field(default_factory=dict)
+    next_phase: str = None
+    result: object = None                 # a passing calibration
+    error: CalibrationError = None        # a refused one
+
+
+def _scan_snapshot(generation, segments, snapshot, thresholds):
+    """The worker's job: protocol scan and, once every phase is in, the solve.
+
+    ``snapshot`` maps segment -> (stamps_ns (N,), gyro (N, 3), accel (N, 3)), copies taken
+    on the executor (:meth:`_SensorBuffer.snapshot`), so the node's buffers are never read here.
+    """
+    out = _ScanOutcome(generation)
+    data = common_time_base(segments, {s: snapshot[s][0] for s in segments},
+                            {s: snapshot[s][1] for s in segments}, {s: snapshot[s][2] for s in segments})
+    if data is None:
+        missing = [s for s in segments if len(snapshot[s][0]) < 2]
+        out.message = f"waiting for data from {', '.join(missing)}" if missing else ""
+        return out
+    stamps, t, gyro, accel = data
+    out.stamps, out.t = stamps, t
+    try:
+        out.found, out.next_phase = scan_protocol(t, gyro, accel, segments, thresholds)
+    except CalibrationError as exc:
+        out.message = f"cannot scan the data: {exc}"
+        return out
+    if out.next_phase is None:
+        out.result, out.error = _solve(segments, snapshot, stamps, t, gyro, accel, out.found, thresholds)
+    return out
+
+
+def _solve(segments, snapshot, stamps, t, gyro, accel, phases, thresholds):
+    """(result, None) for a passing calibration, (None, CalibrationError) for a refused one."""
+    try:
+        check_coverage(stamps, phases, {s: snapshot[s][0] for s in segments})
+        return calibrate(t, gyro, accel, segments, phases=phases, thresholds=thresholds), None
+    except CalibrationError as exc:
+        return None, exc
 
 
 class CalibrationNode(Node):
@@ -129,6 +206,13 @@ class CalibrationNode(Node):
         self._attempts = 0
         self._ref_ns = None
         self._load_error = None
+        # One worker, one scan in flight at a time; a result from before a reset or a
+        # refusal (older generation) is dropped.
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibration_solve")
+        self._scan_job = None
+        self._generation = 0
+        self._scan_poll = self.create_timer(SCAN_POLL_S, self._poll_scan)
+        self._scan_poll.cancel()
         self.get_logger().info(
             f"calibration_node: segments {', '.join(self._segments)}; mode {self._mode}; protocol "
             f"{' -> '.join(self._needed)}; session file {self._session_path or '(none)'}; "
@@ -172,23 +256,16 @@ class CalibrationNode(Node):
             buf.nonfinite += 1
             self._warn.warning(("non_finite", seg), lambda: f"{seg}: non-finite IMU sample "
                                                             f"({buf.nonfinite} so far)")
-        buf.stamps.append(ns)
-        buf.gyro.append(gyro)
-        buf.accel.append(accel)
+        buf.append(ns, gyro, accel)
 
     def _arrays(self):
         """The buffers on a common time base (:func:`buffering.common_time_base`).
 
         Returns (stamps_ns (N,), t (N,) s, gyro, accel) or None if some segment has no data.
         """
-        b = self._buffers
-        return common_time_base(self._segments, {seg: b[seg].stamps for seg in self._segments},
-                                {seg: b[seg].gyro for seg in self._segments},
-                                {seg: b[seg].accel for seg in self._segments})
-
-    def _check_coverage(self, stamps, phases):
-        """Refuse a phase in which a sensor delivered too few samples (silent or dropped out)."""
-        check_coverage(stamps, phases, {seg: b.stamps for seg, b in self._buffers.items()})
+        snapshot = {seg: b.snapshot() for seg, b in self._buffers.items()}
+        return common_time_base(self._segments, *({seg: snapshot[seg][k] for seg in self._segments}
+                                                  for k in range(3)))
 
     # --- the protocol ------------------------------------------------------------------------
     def _tick(self):
@@ -197,11 +274,11 @@ class CalibrationNode(Node):
             if newest is not None:
                 for b in self._buffers.values():
                     b.trim_before(newest - int(self._max_buffer_s * 1e9))
-            if not self._manual:
-                self._scan()
+            if not self._manual and self._scan_job is None:
+                self._start_scan()
         self._publish_status()
 
-    def _scan(self):
+    def _start_scan(self):
         newest = self._newest_stamp()
         silent = {seg: (newest - b.stamps[-1]) * 1e-9 for seg, b in self._buffers.items() if b.stamps}
         silent = {seg: dt for seg, dt in silent.items() if dt > SILENT_S}
@@ -210,18 +287,31 @@ class CalibrationNode(Node):
             self._set_message("no data from " + ", ".join(f"{seg} for {dt:.1f} s" for seg, dt in silent.items())
                               + ": check the board and its bridge; the protocol cannot continue without it")
             return
-        data = self._arrays()
-        if data is None:
-            missing = [s for s, b in self._buffers.items() if len(b.stamps) < 2]
-            if missing:
-                self._set_message(f"waiting for data from {', '.join(missing)}")
+        # Array copies (memcpy) are cheap next to the scan; the worker never sees the live buffers.
+        snapshot = {seg: b.snapshot() for seg, b in self._buffers.items()}
+        self._scan_job = self._worker.submit(_scan_snapshot, self._generation, self._segments, snapshot,
+                                             self._thresholds)
+        self._scan_poll.reset()
+
+    def _poll_scan(self):
+        job = self._scan_job
+        if job is None or not job.done():
             return
-        stamps, t, gyro, accel = data
+        self._scan_poll.cancel()
+        self._scan_job = None
         try:
-            found, nxt = scan_protocol(t, gyro, accel, self._segments, self._thresholds)
-        except CalibrationError as exc:
-            self._set_message(f"cannot scan the data: {exc}")
+            out = job.result()
+        except Exception as exc:  # a bug in the core must not stop the node silently
+            self.get_logger().error(f"calibration scan failed: {type(exc).__name__}: {exc}")
+            self._set_message(f"calibration scan failed ({type(exc).__name__}: {exc}); still capturing")
             return
+        if out.generation != self._generation or self._manual or self._state not in ("capturing", "refused"):
+            return
+        if out.message:
+            self._set_message(out.message)
+        if out.stamps is None or out.message:
+            return
+        stamps, t, found, nxt = out.stamps, out.t, out.found, out.next_phase
         # Keep the buffers to the protocol in progress: from just before the static posture,
         # or the last NO_STATIC_KEEP_S while none is found (so scans stay cheap while the
         # subject walks around before calibrating).
@@ -241,15 +331,18 @@ class CalibrationNode(Node):
             if nxt is not None:
                 self._set_message(f"waiting for '{nxt}': {INSTRUCTIONS[nxt]}")
         if nxt is None:
-            self._run_calibration(stamps, t, gyro, accel, found)
+            self._conclude(stamps, out.result, out.error)
 
     def _run_calibration(self, stamps, t, gyro, accel, phases):
+        """The operator's ``finish``: solved on the executor, since the service answers with it."""
+        snapshot = {seg: (np.frombuffer(b.stamps, dtype=np.int64).copy(), None, None) for seg, b in self._buffers.items()}
+        result, error = _solve(self._segments, snapshot, stamps, t, gyro, accel, phases, self._thresholds)
+        return self._conclude(stamps, result, error)
+
+    def _conclude(self, stamps, result, error):
         self._attempts += 1
-        try:
-            self._check_coverage(stamps, phases)
-            result = calibrate(t, gyro, accel, self._segments, phases=phases, thresholds=self._thresholds)
-        except CalibrationError as exc:
-            self._refuse(exc)
+        if error is not None:
+            self._refuse(error)
             return False
         ref_ns = int(stamps[result.reference_index])
         self._accept(result, ref_ns)
@@ -268,6 +361,7 @@ class CalibrationNode(Node):
                           f"from '{self._needed[0]}'")
         self.get_logger().error(f"calibration refused (attempt {self._attempts}): {exc.reason}; redo {redo}")
         # Start over: the next attempt is a complete protocol from the static posture.
+        self._generation += 1
         for b in self._buffers.values():
             b.clear()
         self._found, self._next_phase, self._marks = {}, self._needed[0], []
@@ -322,6 +416,7 @@ class CalibrationNode(Node):
             if not self._manual:
                 self.get_logger().info("operator marks phases: automatic detection off for this attempt")
             self._manual = True
+            self._generation += 1
             self._state = "capturing"
             self._marks = []
             for b in self._buffers.values():
@@ -363,6 +458,7 @@ class CalibrationNode(Node):
 
     def _on_reset(self, request, response):
         self._subscribe_imu()
+        self._generation += 1
         for b in self._buffers.values():
             b.clear()
         self._state, self._found, self._marks = "capturing", {}, []
@@ -423,6 +519,10 @@ class CalibrationNode(Node):
     @property
     def state(self):
         return self._state
+
+    def destroy_node(self):
+        self._worker.shutdown(wait=False, cancel_futures=True)
+        return super().destroy_node()
 
 
 def main(args=None):

@@ -90,9 +90,14 @@ def test_protocol_to_latched_calibration_then_reload(ros, tmp_path):
     statuses = []
     tester.create_subscription(String, "calibration/status", lambda m: statuses.append(json.loads(m.data)),
                                CALIBRATION_QOS)
+    # The scan and the solve run off the executor: callbacks of other nodes on the same
+    # executor keep running while one is in progress (composed, they are the bridges and EKFs).
+    during_scan = []
+    tester.create_timer(0.002, lambda: during_scan.append(node._scan_job is not None and node._scan_job.running()))
     p = _protocol()
     _publish_protocol(executor, tester, node, p, stop=lambda: node.state == "calibrated")
     assert _spin_until(executor, lambda: node.state == "calibrated", 10.0), statuses[-1:]
+    assert sum(during_scan) >= 3, f"{sum(during_scan)} of {len(during_scan)} timer callbacks ran during a scan"
 
     # A subscriber created after the publication still receives every segment (transient local).
     late = add(Node("late_subscriber", context=ctx))

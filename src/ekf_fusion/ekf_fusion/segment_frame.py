@@ -18,6 +18,7 @@ Plain numpy/scipy; rotations are scipy ``Rotation`` or (4,) w,x,y,z arrays as in
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 from collections import deque
 
 import numpy as np
@@ -36,6 +37,10 @@ class ReferenceLookup:
     BEFORE_HISTORY = "reference older than the history: nearest (oldest) estimate used"
     IN_FUTURE = "reference newer than the latest estimate: nearest (latest) estimate used"
     EMPTY = "no estimate in the history yet"
+
+
+def _stamp_of(entry):
+    return entry[0]
 
 
 class OrientationHistory:
@@ -73,12 +78,15 @@ class OrientationHistory:
             return rotation_from_wxyz(np.array(self._entries[0][1])), ReferenceLookup.BEFORE_HISTORY
         if stamp_s > newest:
             return rotation_from_wxyz(np.array(self._entries[-1][1])), ReferenceLookup.IN_FUTURE
-        stamps = np.fromiter((e[0] for e in self._entries), dtype=float, count=len(self._entries))
-        i = int(np.searchsorted(stamps, stamp_s))
-        if stamps[i] == stamp_s or i == 0:
-            return rotation_from_wxyz(np.array(self._entries[i][1])), ReferenceLookup.INTERPOLATED
-        pair = rotation_from_wxyz(np.stack([self._entries[i - 1][1], self._entries[i][1]]))
-        return Slerp(stamps[i - 1:i + 1], pair)([stamp_s])[0], ReferenceLookup.INTERPOLATED
+        # Bisection on the deque itself: copying two minutes of stamps into an array cost
+        # ~1.3 ms per sensor, on the executor, just as the calibration arrives.
+        i = bisect_left(self._entries, stamp_s, key=_stamp_of)
+        after = self._entries[i]
+        if after[0] == stamp_s or i == 0:
+            return rotation_from_wxyz(np.array(after[1])), ReferenceLookup.INTERPOLATED
+        before = self._entries[i - 1]
+        pair = rotation_from_wxyz(np.stack([before[1], after[1]]))
+        return Slerp([before[0], after[0]], pair)([stamp_s])[0], ReferenceLookup.INTERPOLATED
 
 
 class SegmentFrame:
