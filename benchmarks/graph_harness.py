@@ -438,15 +438,23 @@ def read_bag_indices(bags, rig, delay_s, segments):
 
 
 class HostClockWatch:
-    """Steps of the host's wall clock (``time.time``) against its monotonic clock, sampled
-    by a thread every ``period_s``: stamps and latencies are wall-clock figures, and the
-    simulated boards keep their deadlines on the wall clock, so a step (NTP, a resumed VM)
-    shows as a latency burst or a pause that is the host's, not the graph's. ``steps``:
-    [(wall s after the step, step s)], steps larger than ``threshold_s``."""
+    """Steps of the host's wall clock (``time.time``) against its monotonic clock, and
+    stalls of the host's scheduler, sampled by a thread every ``period_s``.
 
-    def __init__(self, threshold_s: float = 0.005, period_s: float = 0.05):
-        self.threshold_s, self.period_s = threshold_s, period_s
+    Stamps and latencies are wall-clock figures, and the simulated boards keep their
+    deadlines on the wall clock, so a step (NTP, a resumed VM) shows as a latency burst or
+    a pause that is the host's, not the graph's. A stall is a wake-up of this thread (a
+    plain thread of the harness process, not part of the graph) later than ``period_s`` +
+    ``stall_threshold_s``: every process on the host was held that long (CPU steal, a
+    throttled container, a descheduled core), so the graph's samples were late for a
+    reason outside it. ``steps``: [(wall s after the step, step s)] larger than
+    ``threshold_s``; ``stalls``: [(wall s at the wake-up, s late)].
+    """
+
+    def __init__(self, threshold_s: float = 0.005, period_s: float = 0.05, stall_threshold_s: float = 0.05):
+        self.threshold_s, self.period_s, self.stall_threshold_s = threshold_s, period_s, stall_threshold_s
         self.steps = []
+        self.stalls = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="host-clock-watch", daemon=True)
 
@@ -460,20 +468,37 @@ class HostClockWatch:
 
     def _run(self):
         prev = time.time() - time.monotonic()
+        prev_mono = time.monotonic()
         while not self._stop.wait(self.period_s):
-            off = time.time() - time.monotonic()
+            mono = time.monotonic()
+            off = time.time() - mono
             if abs(off - prev) > self.threshold_s:
                 self.steps.append((time.time(), off - prev))
-            prev = off
+            late = mono - prev_mono - self.period_s
+            if late > self.stall_threshold_s:
+                self.stalls.append((time.time(), late))
+            prev, prev_mono = off, mono
 
     def describe(self, t0_wall: float) -> str:
-        """One line for a results table; times in s after ``t0_wall``."""
+        """Lines for a results table (clock steps, scheduler stalls); times in s after ``t0_wall``."""
         if not self.steps:
-            return f"host wall clock: no step larger than {self.threshold_s * 1e3:.0f} ms against the monotonic clock"
-        parts = ", ".join(f"{step:+.3f} s at {t - t0_wall:.0f} s" for t, step in self.steps[:10])
-        more = f" (+{len(self.steps) - 10} more)" if len(self.steps) > 10 else ""
-        return (f"host wall clock STEPPED {len(self.steps)} time(s) against the monotonic clock: {parts}{more}; "
-                "latencies around a step are the host's, not the graph's")
+            lines = [f"host wall clock: no step larger than {self.threshold_s * 1e3:.0f} ms against the monotonic clock"]
+        else:
+            parts = ", ".join(f"{step:+.3f} s at {t - t0_wall:.0f} s" for t, step in self.steps[:10])
+            more = f" (+{len(self.steps) - 10} more)" if len(self.steps) > 10 else ""
+            lines = [f"host wall clock STEPPED {len(self.steps)} time(s) against the monotonic clock: {parts}{more}; "
+                     "latencies around a step are the host's, not the graph's"]
+        if not self.stalls:
+            lines.append(f"host scheduler: no stall longer than {self.stall_threshold_s * 1e3:.0f} ms "
+                         "(a watch thread outside the graph)")
+        else:
+            worst = sorted(self.stalls, key=lambda x: -x[1])[:10]
+            parts = ", ".join(f"{late * 1e3:.0f} ms at {t - t0_wall:.0f} s" for t, late in sorted(worst))
+            more = f" (+{len(self.stalls) - 10} more)" if len(self.stalls) > 10 else ""
+            lines.append(f"host scheduler STALLED {len(self.stalls)} time(s) > {self.stall_threshold_s * 1e3:.0f} ms "
+                         f"(a watch thread outside the graph woke late): {parts}{more}; samples late then "
+                         "were held by the host, not the graph")
+        return "\n".join(lines)
 
 
 class StreamRun:

@@ -21,8 +21,9 @@ except the bridges, which share the rig's process (python-can's virtual bus only
 inside one process). Dropped = instants missing (no message, or a NaN angle) between the
 first and the last fully valid instant. Latency is given over every valid instant and, as
 "steady", from 1 s after the first one on: the first instants after the calibration is
-accepted carry what queued while it was computed (composed, that holds every node's
-executor for ~0.1-0.2 s), reported apart as the warm-up max. CPU is the graph processes' user+system time per wall
+accepted carry what queued while it was accepted and every EKF resolved its heading
+offset (composed: ~20-30 ms of one executor; the solve itself runs on a worker thread),
+reported apart as the warm-up max. CPU is the graph processes' user+system time per wall
 second (in cores); memory is the sum of their resident set sizes at the end of the walk.
 ``--executor`` picks the executor of every graph process (``imu_driver.ros_common.make_executor``).
 """
@@ -116,7 +117,7 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
         node.destroy_node()
         ctx.try_shutdown()
         clock.stop()
-    if clock.steps:
+    if clock.steps or clock.stalls:
         CLOCK_NOTES.append(f"{n_imus} IMUs {rate:g} Hz {mode}: {clock.describe(t_clock0)}")
     valid = [(a, s) for a, s, ok in rx if ok]
     if len(valid) < 10:
@@ -140,7 +141,7 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
 def _steady(stamps, lat_ms):
     """Latency from WARM_UP_S after the first valid instant on (the graph streaming), and the
     largest one before: the first instants after the calibration is accepted carry what
-    queued while it was computed (in the composed process it holds the executor)."""
+    queued while it was accepted (in the composed process, on the one executor)."""
     steady = stamps >= stamps.min() + WARM_UP_S
     if steady.sum() < 10:
         return {}
@@ -185,8 +186,8 @@ def main() -> int:
               if "p99_steady" in r else f"{'-':>6s} {'-':>6s} {'-':>6s} {'-':>13s}")
         print(f"{n:4d} {rate:7g} {mode:>9s} {r['p50']:7.1f} {r['p99']:7.1f} {r['max']:7.1f} {'':8s} {st} "
               f"{100 * r['dropped']:7.2f}% {r['cpu']:9.2f} {r['rss']:7.0f} {r['valid']:6d}")
-    print(f"steady: from {WARM_UP_S:g} s after the first valid instant; warm-up: before it (the backlog "
-          "that queued while the calibration was computed).")
+    print(f"steady: from {WARM_UP_S:g} s after the first valid instant; warm-up: before it (the instants "
+          "that queued while the calibration was accepted and every EKF resolved its heading offset).")
     for note in CLOCK_NOTES:
         print(note)
     return 0

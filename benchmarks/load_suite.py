@@ -58,8 +58,8 @@ def main() -> int:
             err = str(exc)
         finally:
             run.close()
-        if run.clock.steps:
-            err = (err + "; " if err else "") + run.clock.describe(run.t_start)
+        if run.clock.steps or run.clock.stalls:
+            err = (err + "; " if err else "") + run.clock.describe(run.t_start).replace("\n", "; ")
         try:
             rows, notes, never = run.analyse(None)
         except Exception as exc:  # noqa: BLE001 - a run that produced nothing is a result

@@ -111,7 +111,7 @@ def main() -> int:
                    f"({growth:+.1f} ms).")
     for n in notes:
         out.append(f"bag: {n}")
-    out.append(run.clock.describe(run.t_start) + " (times after the rig started).")
+    out.extend(line + " (times after the rig started)." for line in run.clock.describe(run.t_start).split("\n"))
     bad = {k: v for k, v in codes.items() if v not in (0, None, -2, 130)}
     if bad:
         out.append(f"exit codes: {bad}")
