@@ -443,11 +443,11 @@ class HostClockWatch:
 
     Stamps and latencies are wall-clock figures, and the simulated boards keep their
     deadlines on the wall clock, so a step (NTP, a resumed VM) shows as a latency burst or
-    a pause that is the host's, not the graph's. A stall is a wake-up of this thread (a
-    plain thread of the harness process, not part of the graph) later than ``period_s`` +
-    ``stall_threshold_s``: every process on the host was held that long (CPU steal, a
-    throttled container, a descheduled core), so the graph's samples were late for a
-    reason outside it. ``steps``: [(wall s after the step, step s)] larger than
+    a pause that is the host's, not the graph's. A stall is a wake-up of this thread later
+    than ``period_s`` + ``stall_threshold_s``: the thread waits on an Event, so only the
+    host (CPU steal, a throttled container) or this process's GIL held in one C call can
+    hold it that long. In the soak, load and fault suites this process is the simulated
+    rig with its bridges; in ``graph_latency`` it is the probe. ``steps``: [(wall s after the step, step s)] larger than
     ``threshold_s``; ``stalls``: [(wall s at the wake-up, s late)].
     """
 
@@ -490,14 +490,14 @@ class HostClockWatch:
                      "latencies around a step are the host's, not the graph's"]
         if not self.stalls:
             lines.append(f"host scheduler: no stall longer than {self.stall_threshold_s * 1e3:.0f} ms "
-                         "(a watch thread outside the graph)")
+                         "(a watch thread of the benchmark's process)")
         else:
             worst = sorted(self.stalls, key=lambda x: -x[1])[:10]
             parts = ", ".join(f"{late * 1e3:.0f} ms at {t - t0_wall:.0f} s" for t, late in sorted(worst))
             more = f" (+{len(self.stalls) - 10} more)" if len(self.stalls) > 10 else ""
-            lines.append(f"host scheduler STALLED {len(self.stalls)} time(s) > {self.stall_threshold_s * 1e3:.0f} ms "
-                         f"(a watch thread outside the graph woke late): {parts}{more}; samples late then "
-                         "were held by the host, not the graph")
+            lines.append(f"host or benchmark process STALLED {len(self.stalls)} time(s) > "
+                         f"{self.stall_threshold_s * 1e3:.0f} ms (a watch thread of the benchmark's process woke "
+                         f"late): {parts}{more}")
         return "\n".join(lines)
 
 
