@@ -17,22 +17,24 @@ is recorded: who subscribes to ``imu/data_raw`` is read from the ROS graph and j
 from __future__ import annotations
 
 import collections
+import json
 import sys
 import threading
 import time
 
 import can
-from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import Imu
+from std_msgs.msg import String
 
 from imu_driver import canbus, contract
 from imu_driver.bridge_core import COUNTER_NAMES, BoardStream, release_shared_clock, shared_clock
 from imu_driver.firmware import marcha_codec as codec
 from imu_driver.recording_watch import DEFAULT_RECORDER_NODES, OFF, WARN, RecordingWatch, node_fqn
 from imu_driver.imu_cdr import encode_imu
-from imu_driver.ros_common import (IMU_QOS, DiagnosticsPublisher, ParameterError, SerializedPublisher,
-                                   WarningThrottle, declare, refuse_read_only_changes, run_node)
+from imu_driver.ros_common import (IMU_QOS, RECORDING_HEARTBEAT_QOS, DiagnosticsPublisher, ParameterError,
+                                   SerializedPublisher, WarningThrottle, declare, refuse_read_only_changes, run_node)
 from imu_driver.sensor_calibration import CalibrationFileError, load_sensor_calibration
 
 # Counters whose increase within one diagnostics period makes the status WARN.
@@ -179,6 +181,14 @@ class CanBridgeNode(Node):
         # imu/data_raw goes out as imu_cdr bytes, sent with the GIL released (the bus reader
         # thread publishes while the executor works: see ros_common.SerializedPublisher).
         self.raw_pub = SerializedPublisher(self.pub)
+        # validation record's heartbeat for this stream: its liveliness says within a lease
+        # (2 s) that the recorder stopped, where the graph lists a killed one for ~20 s.
+        self._heartbeat = {"alive": 0, "not_alive": 0, "bag": ""}
+        self._heartbeat_sub = None
+        if self._recording.enabled:
+            self._heartbeat_sub = self.create_subscription(
+                String, contract.TOPIC_RECORDING, self._on_heartbeat, RECORDING_HEARTBEAT_QOS,
+                event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_heartbeat_liveliness))
         self._frame_id_bytes = self.frame_id.encode()
         self.diagnostics = DiagnosticsPublisher(self, hardware_id=f"marcha board {self.board_id}",
                                                 period_s=self.diagnostics_period_s)
@@ -280,12 +290,36 @@ class CanBridgeNode(Node):
         for a while (the event has no node names, and a new one's resolves late)."""
         self._graph_poll_until = time.monotonic() + _GRAPH_SETTLE_S
 
+    def _on_heartbeat(self, msg):
+        try:
+            self._heartbeat["bag"] = str(json.loads(msg.data).get("bag", ""))
+        except (ValueError, AttributeError):
+            self._warn.warning("heartbeat", f"unreadable recorder heartbeat on {contract.TOPIC_RECORDING}")
+
+    def _on_heartbeat_liveliness(self, event):
+        """A recorder's heartbeat came or lost its liveliness: judge the recording now."""
+        self._heartbeat["alive"], self._heartbeat["not_alive"] = event.alive_count, event.not_alive_count
+        if self._check_recording(time.monotonic()).state != self._recording_state:
+            self.diagnostics.publish()
+
     def _check_recording(self, now_m):
-        """The recording verdict from the subscribers of ``imu/data_raw`` now."""
-        subs = () if not self._recording.enabled else [
-            (node_fqn(i.node_namespace, i.node_name), bytes(i.endpoint_gid))
-            for i in self.get_subscriptions_info_by_topic(self.pub.topic_name)]
-        return self._recording.update(now_m, subs)
+        """The recording verdict from the subscribers of ``imu/data_raw`` and the recorders'
+        heartbeats now."""
+        if not self._recording.enabled:
+            return self._recording.update(now_m, ())
+        subs = [(node_fqn(i.node_namespace, i.node_name), bytes(i.endpoint_gid))
+                for i in self.get_subscriptions_info_by_topic(self.pub.topic_name)]
+        silent = ()
+        hb = self._heartbeat
+        if hb["not_alive"] and not hb["alive"]:
+            # Every heartbeat is down: the recorders publishing one (still listed until their
+            # DDS lease) have stopped. Counts only: with one alive, none is named silent.
+            silent = {node_fqn(i.node_namespace, i.node_name)
+                      for i in self.get_publishers_info_by_topic(self._heartbeat_sub.topic_name)}
+        status = self._recording.update(now_m, subs, silent)
+        if hb["bag"] and hb["alive"]:
+            status.values["bag"] = hb["bag"]
+        return status
 
     # --- diagnostics ------------------------------------------------------------------------
     def _faults_now(self, now_m, counters, bus_state):

@@ -47,6 +47,10 @@ TOPIC_IMU = "imu/data"
 TOPIC_CALIBRATION = "calibration"
 TOPIC_JOINT_ANGLES = "joint_angles"
 TOPIC_DIAGNOSTICS = "/diagnostics"
+# The recorder's heartbeat for one segment's raw stream (std_msgs/String, JSON: bag,
+# messages recorded), published while it records <seg>/imu/data_raw; its liveliness
+# (RECORDING_HEARTBEAT_QOS) tells the bridge within a lease that the recorder is gone.
+TOPIC_RECORDING = "imu/recording"
 
 
 def check_side(side: str) -> None:

@@ -18,6 +18,13 @@ What the graph can and cannot tell (measured here, rclpy 7.1 / Fast DDS 2.14, lo
   by mistake under one name look the same; once both have been listed together for longer
   than a lease, the older one is alive and the suspicion is dropped.
 
+``validation record`` also publishes a heartbeat per recorded raw stream
+(``<seg>/imu/recording``, liveliness lease 2 s: ``ros_common.RECORDING_HEARTBEAT_QOS``). A
+bridge passes the recorders whose heartbeat lost its liveliness as ``silent``: they no
+longer count as recording although still listed, so a killed ``validation record`` is
+reported within the heartbeat lease (~2 s) instead of the DDS lease. ``ros2 bag record``
+has no heartbeat and is still judged from the graph alone.
+
 Times are seconds on any monotonic clock (the caller's); endpoint ids are any hashable
 value unique per subscription (the node passes the DDS endpoint GID).
 """
@@ -102,6 +109,7 @@ class RecordingWatch:
         self._unrecorded_since: float | None = None
         self._gone: tuple = ()          # names of the recorders whose going left none
         self.interruptions = 0          # times the recording was seen to stop or restart
+        self._heartbeat_lost = False    # the stop was seen from the heartbeat, not the graph
         self._last_state = NEVER
 
     @property
@@ -111,10 +119,12 @@ class RecordingWatch:
     def is_recorder(self, fqn: str) -> bool:
         return fqn in self._qualified or fqn.rsplit("/", 1)[-1] in self._bare
 
-    def update(self, t_s: float, subscribers: Iterable[tuple]) -> RecordingStatus:
+    def update(self, t_s: float, subscribers: Iterable[tuple], silent: Iterable[str] = ()) -> RecordingStatus:
         """``subscribers``: ``(node fully qualified name, endpoint id)`` per subscription of
         the topic now (unresolved names such as ``/_NODE_NAME_UNKNOWN_`` are simply not
-        recorders yet). Returns the verdict at ``t_s``."""
+        recorders yet). ``silent``: fully qualified names of recorders whose heartbeat lost
+        its liveliness (killed or stalled): listed or not, they do not record. Returns the
+        verdict at ``t_s``."""
         if not self.enabled:
             return RecordingStatus(OK, OFF, "", values={"recording": OFF})
         listed = {eid: fqn for fqn, eid in subscribers if self.is_recorder(fqn)}
@@ -138,15 +148,19 @@ class RecordingWatch:
                 ep.duplicate = True     # a dead one would have left the graph by now
             else:
                 restarted.append(newest[ep.node])
-        live = sorted({ep.node for ep in eps.values()})
+        silent = set(silent)
+        live = sorted({ep.node for ep in eps.values() if ep.node not in silent})
+        stopped = sorted({ep.node for ep in eps.values() if ep.node in silent})
 
         if live:
             self._ever_recorded = True
             self._unrecorded_since = None
             self._gone = ()
+            self._heartbeat_lost = False
         elif self._ever_recorded and self._unrecorded_since is None:
             self._unrecorded_since = t_s
-            self._gone = tuple(sorted({ep.node for ep in gone}))
+            self._gone = tuple(stopped) or tuple(sorted({ep.node for ep in gone}))
+            self._heartbeat_lost = bool(stopped)
 
         if restarted:
             state = RESTARTED
@@ -174,6 +188,11 @@ class RecordingWatch:
             return RecordingStatus(OK, state, f"recorded by {names}", tuple(live), values)
         if state == NOT_RECORDED:
             who = ", ".join(self._gone) or "recorder"
+            if self._heartbeat_lost:
+                return RecordingStatus(
+                    WARN, state,
+                    f"not recorded for {t_s - self._unrecorded_since:.1f} s: recorder {who} stopped its heartbeat "
+                    f"(killed, or stalled for more than its liveliness lease)", (), values)
             return RecordingStatus(
                 WARN, state,
                 f"not recorded for {t_s - self._unrecorded_since:.1f} s: recorder {who} gone (a killed recorder "

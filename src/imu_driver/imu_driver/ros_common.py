@@ -13,6 +13,11 @@ QoS per stream (the choice is part of the README contract):
   every instant even from a loaded host; a controller should subscribe with :data:`CONTROLLER_QOS`
   (BEST_EFFORT, KEEP_LAST 1: a late angle is worthless to it, it wants the newest).
 * ``/diagnostics``: RELIABLE, KEEP_LAST 10.
+* ``imu/recording`` (the recorder's heartbeat per raw stream): RELIABLE, KEEP_LAST 1,
+  TRANSIENT_LOCAL, liveliness MANUAL_BY_TOPIC with a 2 s lease, published every 0.25 s. A
+  killed recorder's subscription stays in the graph until its DDS participant's lease
+  (~20 s); its heartbeat's liveliness is lost within 2 s. A recorder stalled longer than
+  that (not killed) shows the same way, and comes back when it resumes.
 """
 from __future__ import annotations
 
@@ -22,7 +27,8 @@ import time
 
 from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from rclpy.duration import Duration
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy)
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 
 IMU_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
@@ -38,6 +44,13 @@ CONTROLLER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                             reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+RECORDING_HEARTBEAT_PERIOD_S = 0.25
+RECORDING_HEARTBEAT_LEASE_S = 2.0
+RECORDING_HEARTBEAT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                                     reliability=ReliabilityPolicy.RELIABLE,
+                                     durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                                     liveliness=LivelinessPolicy.MANUAL_BY_TOPIC,
+                                     liveliness_lease_duration=Duration(seconds=RECORDING_HEARTBEAT_LEASE_S))
 
 
 class ParameterError(ValueError):

@@ -90,3 +90,29 @@ def test_off_when_no_recorder_names_and_bad_names_refused():
 def test_node_fqn():
     assert node_fqn("/", "recorder") == "/recorder"
     assert node_fqn("/lab", "recorder") == "/lab/recorder"
+
+
+def test_a_recorder_whose_heartbeat_stopped_is_not_recording_although_still_listed():
+    w = RecordingWatch()
+    assert w.update(0.0, [EKF, REC]).state == RECORDED
+    s = w.update(1.0, [EKF, REC], silent={"/recorder"})
+    assert (s.level, s.state) == (WARN, NOT_RECORDED)
+    assert "recorder /recorder stopped its heartbeat" in s.message and "not recorded for 0.0 s" in s.message
+    # Its subscription leaves the graph at the DDS lease: still not recorded, same start.
+    s = w.update(20.0, [EKF])
+    assert s.state == NOT_RECORDED and "not recorded for 19.0 s" in s.message
+    assert s.values["recording_interruptions"] == 1
+    # A stalled (not killed) recorder whose heartbeat resumes records again.
+    w = RecordingWatch()
+    w.update(0.0, [REC])
+    assert w.update(1.0, [REC], silent={"/recorder"}).state == NOT_RECORDED
+    s = w.update(2.0, [REC])
+    assert (s.level, s.state) == (OK, RECORDED) and s.values["recording_interruptions"] == 1
+
+
+def test_another_recorder_keeps_the_topic_recorded_when_one_heartbeat_stops():
+    w = RecordingWatch()
+    both = [REC, ("/rosbag2_recorder", "b1")]
+    assert w.update(0.0, both).recorders == ("/recorder", "/rosbag2_recorder")
+    s = w.update(1.0, both, silent={"/recorder"})
+    assert (s.level, s.state, s.recorders) == (OK, RECORDED, ("/rosbag2_recorder",))

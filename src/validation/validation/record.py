@@ -27,10 +27,12 @@ from pathlib import Path
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
 
 from imu_driver import contract
 from imu_driver.ros_common import (CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, JOINT_ANGLES_QOS,
-                                   DiagnosticsPublisher, ParameterError, declare, run_node)
+                                   RECORDING_HEARTBEAT_PERIOD_S, RECORDING_HEARTBEAT_QOS, DiagnosticsPublisher,
+                                   ParameterError, declare, run_node)
 from validation.bagio import (COMPRESSIONS, SESSION_INFO_TOPIC, SESSION_METADATA_NAME, BagError,
                               BagWriter, qos_dict, qos_profile_to_dict)
 from validation.flow_watch import FlowWatch
@@ -201,6 +203,11 @@ class RecorderNode(Node):
         self._discovery_timer = self.create_timer(p["discovery_period_s"], self.discover)
         self._flush_timer = self.create_timer(p["flush_period_s"], self._flush)
         self._flow_timer = self.create_timer(self._flow_period_s, self._check_flow)
+        # Heartbeat per recorded raw stream (contract.TOPIC_RECORDING): a bridge learns within
+        # the liveliness lease that this recorder stopped (killed, stalled, write error),
+        # where the graph alone keeps a killed recorder listed for the DDS lease (~20 s).
+        self._heartbeats = {}
+        self._heartbeat_timer = self.create_timer(RECORDING_HEARTBEAT_PERIOD_S, self._beat)
         what = ", ".join(p["topics"]) if p["topics"] else f"regex {p['topic_regex']}"
         self.get_logger().info(
             f"recording to {self.bag_path} ({p['compression']}, flush every {p['flush_period_s']} s, "
@@ -272,6 +279,22 @@ class RecorderNode(Node):
                 qos, raw=True)
             self.get_logger().info(f"recording {name} [{types[0]}] ({qos.reliability.name.lower()}, "
                                    f"{qos.durability.name.lower()}, depth {qos.depth})")
+            raw_suffix = "/" + contract.TOPIC_IMU_RAW
+            if name.endswith(raw_suffix):
+                self._heartbeats[name] = self.create_publisher(
+                    String, name[:-len(raw_suffix)] + "/" + contract.TOPIC_RECORDING, RECORDING_HEARTBEAT_QOS)
+                self._beat_one(name)
+
+    def _beat(self) -> None:
+        # Silent once recording stopped: a bag that no longer grows is not "recorded".
+        if self.error or self._closed:
+            return
+        for topic in self._heartbeats:
+            self._beat_one(topic)
+
+    def _beat_one(self, topic: str) -> None:
+        self._heartbeats[topic].publish(String(data=json.dumps(
+            {"bag": str(self.bag_path), "topic": topic, "messages": self.counts.get(topic, 0)})))
 
     def _skip(self, name: str, why: str) -> None:
         self._skipped[name] = why
@@ -354,8 +377,10 @@ class RecorderNode(Node):
         if self._closed:
             return
         self._closed = True
-        for timer in (self._discovery_timer, self._flush_timer, self._flow_timer):
+        for timer in (self._discovery_timer, self._flush_timer, self._flow_timer, self._heartbeat_timer):
             self.destroy_timer(timer)
+        for pub in self._heartbeats.values():
+            self.destroy_publisher(pub)
         for sub in self._subs.values():
             self.destroy_subscription(sub)
         try:
