@@ -85,3 +85,13 @@ finally:
     node.destroy_node()
     rclpy.try_shutdown()
 """
+
+
+def latest_status(diagnostic_arrays, name: str):
+    """The newest ``DiagnosticStatus`` called ``name`` among received ``DiagnosticArray``s,
+    with its values as a dict: ``(status, {key: value})``, or ``(None, {})``."""
+    for arr in reversed(diagnostic_arrays):
+        for st in arr.status:
+            if st.name == name:
+                return st, {kv.key: kv.value for kv in st.values}
+    return None, {}

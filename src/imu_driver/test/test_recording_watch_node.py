@@ -16,7 +16,7 @@ from rclpy.parameter import Parameter
 from imu_driver.can_bridge_node import CanBridgeNode
 from imu_driver.ros_common import DIAGNOSTICS_QOS, ParameterError
 from imu_driver.simulated_rig import SimulatedRig, synthetic_source
-from imu_driver.testing import RECORDER_STAND_IN, ros_graph, spin_until
+from imu_driver.testing import RECORDER_STAND_IN, latest_status, ros_graph, spin_until
 
 ros = pytest.fixture(ros_graph)
 
@@ -31,11 +31,7 @@ def _start_recorder():
 
 
 def _bridge_status(diags):
-    for arr in reversed(diags):
-        for st in arr.status:
-            if st.name == "pelvis/can_bridge: pelvis imu":
-                return st, {kv.key: kv.value for kv in st.values}
-    return None, {}
+    return latest_status(diags, "pelvis/can_bridge: pelvis imu")
 
 
 def test_bridge_reports_recorder_present_gone_and_restarted_after_sigkill(ros):

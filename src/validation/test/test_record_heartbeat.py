@@ -20,17 +20,13 @@ from imu_driver.can_bridge_node import CanBridgeNode
 from imu_driver.recording_watch import DDS_LEASE_S
 from imu_driver.ros_common import DIAGNOSTICS_QOS, RECORDING_HEARTBEAT_LEASE_S, RECORDING_HEARTBEAT_QOS
 from imu_driver.simulated_rig import SimulatedRig, synthetic_source
-from imu_driver.testing import ros_graph, spin_until
+from imu_driver.testing import latest_status, ros_graph, spin_until
 
 ros = pytest.fixture(ros_graph)
 
 
 def _bridge_status(diags):
-    for arr in reversed(diags):
-        for st in arr.status:
-            if st.name == "pelvis/can_bridge: pelvis imu":
-                return st, {kv.key: kv.value for kv in st.values}
-    return None, {}
+    return latest_status(diags, "pelvis/can_bridge: pelvis imu")
 
 
 def test_killed_recorder_is_reported_within_its_heartbeat_lease(ros, tmp_path):
