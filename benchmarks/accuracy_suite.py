@@ -106,7 +106,7 @@ def run_subject(seed: int, segments: tuple, walk_s: float, study_dir: str, thesi
     nominal = dict(streams)
     min_max = {}
     for seg in segments:
-        rec = model.simulate_six_position(seed=seed, segment=seg, gravity_mps2=LOCAL_GRAVITY)
+        rec = model.simulate_rolling(seed=seed, segment=seg, gravity_mps2=LOCAL_GRAVITY)
         a6, g6 = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
         fit, positions, _ = calibrate_board(rec.t, a6, g6, rec.rate_hz, g=LOCAL_GRAVITY)
         streams[seg] = fit.apply(*nominal[seg])

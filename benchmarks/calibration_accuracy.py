@@ -60,7 +60,7 @@ def measured_signals(session, model, seed, board_gyro="matrix"):
     the gyro correction from the turns between faces, what the bridge applies) or 'bias'."""
     gyro, accel = {}, {}
     for seg in session.segments:
-        rec = model.simulate_six_position(seed=seed, segment=seg, gravity_mps2=session.gravity_mps2)
+        rec = model.simulate_rolling(seed=seed, segment=seg, gravity_mps2=session.gravity_mps2)
         a6, g6 = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
         fit, _, _ = calibrate_board(rec.t, a6, g6, rec.rate_hz, g=session.gravity_mps2)
         if board_gyro == "bias":

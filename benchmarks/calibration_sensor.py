@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
 """Six-position sensor calibration: thesis min-max vs least squares vs imucal's Ferraris method.
 
-    python benchmarks/calibration_sensor.py [--boards 20] [--seed 0]
+    python benchmarks/calibration_sensor.py [--boards 20] [--seed 0] [--routine rolling|six-position]
 
-Per board: ``Mpu6050Model.simulate_six_position`` (hand-held faces tilted ~0.7°, DLPF,
-noise, quantisation, ±8 g / ±1000 °/s), faces found from the stream by
-``calibration.sensor_model.positions_from_stream``, then each method. Error of the
+Per board: ``Mpu6050Model.simulate_rolling`` (the lab's routine; ``--routine six-position``
+the older ``simulate_six_position``: hand-held faces tilted ~0.7°, DLPF, noise,
+quantisation, ±8 g / ±1000 °/s), faces found from the stream by
+``calibration.sensor_model.positions_from_stream`` (the longest window of each face), then
+each method on the faces alone (the joint fit with the turns: ``calibration_sensor_residuals.py``). Error of the
 calibrated accelerometer against the board's TRUE error model (``BoardErrors``) over
 500 random orientations of a still board: direction error of gravity (deg) and norm
 error (m/s²); gyro bias error (°/s) against the true bias at the end of the recording.
@@ -66,6 +68,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--boards", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--routine", default="rolling", choices=("rolling", "six-position"))
     args = ap.parse_args()
     methods = {"nominal (none)": None, "thesis min-max": "mm", "LS diagonal": "none", "LS full": "full",
                "LS auto": "auto", "imucal Ferraris": "imucal"}
@@ -76,7 +79,8 @@ def main():
         model = Mpu6050Model(accel_range_g=8, gyro_range_dps=1000, seed=args.seed * 1000 + b)
         seg = SEGS[b % len(SEGS)]
         g = 9.81
-        rec = model.simulate_six_position(seed=b, segment=seg, gravity_mps2=g)
+        simulate = model.simulate_rolling if args.routine == "rolling" else model.simulate_six_position
+        rec = simulate(seed=b, segment=seg, gravity_mps2=g)
         accel, gyro = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
         positions = positions_from_stream(accel, gyro, rec.rate_hz)
         assert sorted(p.face for p in positions) == sorted(FACES), [p.face for p in positions]
@@ -97,7 +101,8 @@ def main():
                 if how == "auto" and fit.method.endswith("full"):
                     chosen_full += 1
             res[name].append(evaluate(fit, errors, true_bias, g, rng))
-    print(f"Six-position sensor calibration, {args.boards} simulated MPU-6050 boards (±8 g, DLPF 44 Hz), "
+    print(f"Six-position sensor calibration ({args.routine} routine), {args.boards} simulated MPU-6050 boards "
+          f"(±8 g, DLPF 44 Hz), "
           f"errors over 500 random still orientations per board")
     print(f"{'method':<18} {'gravity dir. error (deg)':>26} {'|a| error (m/s²)':>22} {'gyro bias error (°/s)':>24}")
     print(f"{'':<18} {'median':>12} {'worst':>12} {'median':>10} {'worst':>10} {'median':>11} {'worst':>11}")

@@ -4,7 +4,7 @@
     python benchmarks/ekf_ankle_error_split.py [--seeds 4,5,1014] [--walk 60]
 
 Per seed, the right leg is simulated and sensor-calibrated as in ``accuracy_suite.py``
-(six-position board calibration, anatomical calibration on the protocol), the EKF core runs
+(rolling-routine board calibration, anatomical calibration on the protocol), the EKF core runs
 on the shank and foot streams, and the ankle dorsiflexion over the walk is recomputed with
 parts of the estimate replaced by the simulator's truth (every estimate turned to the true
 heading per sample, so only inclination errors remain):
@@ -61,7 +61,7 @@ def subject(seed: int, walk_s: float):
     session, nominal, model = simulated_raw_streams(seed, SEGMENTS, walk_s, calibrated=False, return_model=True)
     fits, streams = {}, {}
     for seg in SEGMENTS:
-        rec = model.simulate_six_position(seed=seed, segment=seg, gravity_mps2=LOCAL_GRAVITY)
+        rec = model.simulate_rolling(seed=seed, segment=seg, gravity_mps2=LOCAL_GRAVITY)
         a6, g6 = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
         fits[seg], _, _ = calibrate_board(rec.t, a6, g6, rec.rate_hz, g=LOCAL_GRAVITY)
         streams[seg] = fits[seg].apply(*nominal[seg])

@@ -4,9 +4,11 @@ The schema is owned by :mod:`imu_driver.sensor_calibration` (the bridge reads it
 ``format: marcha_sensor_calibration``, ``version: 1``). This module fills it from a
 :class:`calibration.sensor_model.SensorFit` and adds information keys the bridge
 ignores: ``firmware_version``, ``accel_scale``, ``misalignment_used``, per-face
-``residuals``, the face means and, when fitted, ``gyro_correction`` (3×3 ``K``,
-``g = K·(g_nominal − gyro_bias)``, :func:`calibration.sensor_model.fit_gyro_correction`)
-with ``gyro_correction_fit`` (the bridge applies it). No rclpy here.
+``residuals``, the face means (windows of one face pooled) and, when fitted,
+``gyro_correction`` (3×3 ``K``, ``g = K·(g_nominal − gyro_bias)``, the bridge applies it,
+:func:`calibration.sensor_model.fit_jointly`) with ``gyro_correction_fit`` (the fit's
+summary: turns, residuals, per-axis ``gyro_scale_sd_pct``, ``poorly_determined_axes``).
+No rclpy here.
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ import yaml
 
 from imu_driver.sensor_calibration import (CalibrationFileError, SensorCalibration, load_sensor_calibration)
 
-from .sensor_model import SensorFit
+from .sensor_model import SensorFit, pooled_by_face
 from .yaml_file import write_yaml_atomically
 
 __all__ = ["write_board_file", "read_board_file", "CalibrationFileError"]
@@ -55,10 +57,13 @@ def write_board_file(path: str, fit: SensorFit, board_id: int, accel_range_g: in
     data["residuals"] = _plain(fit.residuals)
     if gyro_fit is not None:
         data["gyro_correction_fit"] = _plain(gyro_fit)   # gyro_correction itself: cal.to_dict()
-    data["faces"] = {p.face: {"accel_mean_mps2": _plain(p.accel_mean), "gyro_mean_radps": _plain(p.gyro_mean),
-                              "samples": int(p.n)} for p in positions}
+    # A face visited several times (rolling routine): its windows pooled, and how many there were.
+    positions = list(positions)
+    data["faces"] = {f: {"accel_mean_mps2": _plain(p.accel_mean), "gyro_mean_radps": _plain(p.gyro_mean),
+                         "samples": int(p.n), "windows": sum(q.face == f for q in positions)}
+                     for f, p in pooled_by_face(positions).items()}
     write_yaml_atomically(path, data,
-                          "# marcha sensor calibration (schema: imu_driver docs/protocol.md), six-position\n")
+                          "# marcha sensor calibration (schema: imu_driver docs/protocol.md)\n")
     return cal
 
 

@@ -1,14 +1,25 @@
-"""Guided six-position calibration of one board: ``ros2 run calibration sensor_calibration
+"""Guided sensor calibration of one board: ``ros2 run calibration sensor_calibration
 --ros-args -r __ns:=/thigh_r``.
 
 Run the board's bridge WITHOUT a ``sensor_calibration_file`` (nominal scale). This
-node subscribes ``imu/data_raw``, tells the operator which face to lay the board on
-(log and ``sensor_calibration/status``, std_msgs/String JSON), waits until the board
-has been still for ``hold_s``, finds which axis points up, accepts the face or
-rejects a position held badly (tilted, moving, already captured), and after the six
-faces fits :func:`calibration.sensor_model.fit_six_position` and writes
-``<output_dir>/board_<id>.yaml`` in the bridge's schema. Board id, firmware version
-and ranges come from the bridge's ``/diagnostics`` unless given as parameters.
+node subscribes ``imu/data_raw``, tells the operator what to do with the board (log and
+``sensor_calibration/status``, std_msgs/String JSON), waits until the board has been
+still for ``hold_s``, finds which axis points up, and accepts the position or rejects
+one held badly (tilted, moving). ``routine``:
+
+* ``rolling`` (default): the box is rolled over its edges along the table, four
+  quarter-turns about each board axis lying horizontal (x, then y, then z), still on
+  each face; the node counts the quarter-turns per axis from the faces it sees and asks
+  for the next roll; done after 360° about every axis;
+* ``six_face``: the older routine, each face once in any order (a face captured twice is
+  rejected); its shortest turns may leave a gyro axis barely turned.
+
+Then it runs the offline core (:func:`calibration.sensor_model.fit_six_position` on one
+window per face, :func:`calibration.sensor_model.fit_jointly` on all positions and the
+turns between them, as ``calibrate_board`` does), WARNs naming any gyro axis whose scale
+the capture did not determine, and writes ``<output_dir>/board_<id>.yaml`` in the
+bridge's schema. Board id, firmware version and ranges come from the bridge's
+``/diagnostics`` unless given as parameters.
 """
 from __future__ import annotations
 
@@ -29,8 +40,9 @@ from imu_driver.ros_common import (CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, de
                                    refuse_read_only_changes, run_node, WarningThrottle)
 
 from .board_file import write_board_file
-from .sensor_model import (FACES, PositionStats, SensorCalibrationError, face_of, fit_jointly,
-                           fit_six_position)
+from .sensor_model import (FACES, ROLLING_QUARTER_TURNS, PositionStats, SensorCalibrationError, face_of,
+                           fit_jointly, fit_six_position, gyro_determination_warning, one_per_face,
+                           quarter_turn_axis, refine_positions, rolled_face)
 
 FACE_HINT = {
     "z_up": "board flat, component side (sensor +z) up",
@@ -45,8 +57,7 @@ EVALUATE_EVERY = 10
 # The whole capture is kept for the gyro fit (the turns between the faces); beyond this many
 # samples (~33 min at 100 Hz) it is dropped and the file carries no gyro correction.
 MAX_STREAM_SAMPLES = 200_000
-# A gyro correction is kept only if it explains the turns to within this (rms of the gravity
-# direction after integrating each turn; the faces' own placement errors give ~0.5°).
+ROUTINES = ("rolling", "six_face")
 
 
 class SensorCalibrationNode(Node):
@@ -75,8 +86,12 @@ class SensorCalibrationNode(Node):
                                 "scaled to (e.g. 9.78 in Mexico City).", read_only=True, min_value=9.7, max_value=9.9)
         self._misalignment = declare(self, "misalignment", "auto", "Cross-axis terms: fit when supported by "
                                      "the data, always, or never.", read_only=True, choices=["auto", "full", "none"])
+        self._routine = declare(self, "routine", "rolling", "Calibration routine: 'rolling' (roll the box over "
+                                "its edges, four quarter-turns about each board axis lying horizontal: "
+                                "determines the gyro scale on every axis) or 'six_face' (each face once, "
+                                "the older routine).", read_only=True, choices=list(ROUTINES))
         refuse_read_only_changes(self, ["board_id", "firmware_version", "accel_range_g", "gyro_range_dps",
-                                        "output_dir", "misalignment", "local_gravity_m_s2"])
+                                        "output_dir", "misalignment", "local_gravity_m_s2", "routine"])
         self._segment = segment_from_namespace(self.get_namespace())
         if self._segment and self._segment not in SEGMENTS:
             self.get_logger().warning(f"namespace segment {self._segment!r} is not a contract segment; "
@@ -94,31 +109,61 @@ class SensorCalibrationNode(Node):
         self.create_service(Trigger, "sensor_calibration/restart", self._on_restart)
         self._restart()
         self.get_logger().info(
-            f"six-position calibration of {self._segment or 'board'} on {self.resolve_topic_name(TOPIC_IMU_RAW)}: "
-            f"hold each face {self._hold_s:g} s, max tilt {self._max_tilt:g}°, misalignment {self._misalignment}; "
-            f"output {self._output_dir}")
+            f"{self._routine} sensor calibration of {self._segment or 'board'} on "
+            f"{self.resolve_topic_name(TOPIC_IMU_RAW)}: hold each face {self._hold_s:g} s, max tilt "
+            f"{self._max_tilt:g}°, misalignment {self._misalignment}; output {self._output_dir}")
         self._announce()
 
     # --- state ------------------------------------------------------------------------------
     def _restart(self):
-        self._positions = {}
+        self._positions = {}          # face -> its first capture (one per face, the six-position fit)
+        self._captures = []           # every accepted position, capture order (the joint fit)
+        self._quarter_turns = {"x": 0, "y": 0, "z": 0}
+        self._last_roll = None        # axis of the last quarter-turn
         self._state = "capturing"
         self._armed = True            # the board must move between two captures
         self._message = ""
         self._result_path = None
         self._fit = None
+        self._gyro_fit = None
         self._stamps.clear(), self._accel.clear(), self._gyro.clear()
         self._stream = ([], [], [])   # every sample of the capture: t (s), accel, gyro (nominal)
         self._windows = []            # (i0, i1) of each accepted face in the stream, capture order
 
+    def _next_roll_axis(self):
+        """Rolling routine: the first board axis (x, y, z) with fewer than four quarter-turns, or None."""
+        return next((ax for ax in "xyz" if self._quarter_turns[ax] < ROLLING_QUARTER_TURNS), None)
+
     def _next_face(self):
-        return next((f for f in FACES if f not in self._positions), None)
+        if self._routine == "six_face":
+            return next((f for f in FACES if f not in self._positions), None)
+        axis = self._next_roll_axis()
+        if axis is None:
+            return None
+        if not self._captures:
+            return "z_up"
+        last = self._captures[-1].face
+        if last[0] == axis:
+            # That axis points up: one more quarter-turn the way the box was rolling lays it horizontal.
+            axis = self._last_roll if self._last_roll not in (None, axis) else \
+                next(ax for ax in "xyz" if ax != axis)
+        return rolled_face(last, axis)
 
     def _announce(self, prefix=""):
         nxt = self._next_face()
-        if nxt is not None:
+        if nxt is None:
+            return
+        if self._routine == "six_face":
             self._set(f"{prefix}put the board on face {nxt} ({FACE_HINT[nxt]}) and hold it still "
                       f"{self._hold_s:g} s [{len(self._positions)}/6]")
+        elif not self._captures:
+            self._set(f"{prefix}put the box on the table on face {nxt} ({FACE_HINT[nxt]}) and hold it still "
+                      f"{self._hold_s:g} s")
+        else:
+            axis = quarter_turn_axis(self._captures[-1].face, nxt)
+            done = ", ".join(f"{ax} {n}/{ROLLING_QUARTER_TURNS}" for ax, n in self._quarter_turns.items())
+            self._set(f"{prefix}roll the box a quarter-turn over its edge about its {axis} axis (lying "
+                      f"horizontal) onto face {nxt}, hold it still {self._hold_s:g} s [quarter-turns {done}]")
 
     def _set(self, message, level="info"):
         if message != self._message:
@@ -130,7 +175,9 @@ class SensorCalibrationNode(Node):
                 self.get_logger().warning(message)
             else:
                 self.get_logger().info(message)
-        status = {"state": self._state, "faces_done": [f for f in FACES if f in self._positions],
+        status = {"state": self._state, "routine": self._routine,
+                  "faces_done": [f for f in FACES if f in self._positions],
+                  "positions": len(self._captures), "quarter_turns": dict(self._quarter_turns),
                   "next_face": self._next_face() if self._state == "capturing" else None,
                   "message": self._message, "board_id": self._effective("board_id"),
                   "samples": self._count, "nonfinite": self._nonfinite}
@@ -139,6 +186,9 @@ class SensorCalibrationNode(Node):
         if self._fit is not None:
             status["method"] = self._fit.method
             status["accel_norm_rms_m_s2"] = self._fit.residuals["accel_norm_rms_m_s2"]
+        if self._gyro_fit is not None:
+            status["gyro_scale_sd_pct"] = self._gyro_fit.get("gyro_scale_sd_pct")
+            status["gyro_poorly_determined_axes"] = self._gyro_fit.get("poorly_determined_axes")
         self._status_pub.publish(String(data=json.dumps(status, sort_keys=True)))
 
     def _effective(self, key):
@@ -203,8 +253,11 @@ class SensorCalibrationNode(Node):
             self._set("the bridge applies a calibration file: restart it without sensor_calibration_file "
                       "(this needs nominal data)", "error")
             return
-        if face in self._positions:
+        if self._routine == "six_face" and face in self._positions:
             self._announce(prefix=f"face {face} is already captured; ")
+            return
+        if self._routine == "rolling" and self._captures and face == self._captures[-1].face:
+            self._announce(prefix=f"face {face} again (the last position); ")
             return
         if tilt > self._max_tilt:
             self._set(f"position rejected: face {face} held {tilt:.1f}° off its axis (limit "
@@ -216,18 +269,29 @@ class SensorCalibrationNode(Node):
             window = (n - len(self._stamps), n)
             self._windows.append(window)
         # The window ties the face to the kept stream: the joint fit integrates the turns between.
-        self._positions[face] = PositionStats.from_samples(face, accel, gyro, window=window)
+        position = PositionStats.from_samples(face, accel, gyro, window=window)
+        roll = quarter_turn_axis(self._captures[-1].face, face) if self._captures else None
+        if roll is not None:
+            self._quarter_turns[roll] += 1
+            self._last_roll = roll
+        self._captures.append(position)
+        self._positions.setdefault(face, position)
         extra = "" if face == nxt else f" (asked for {nxt}; accepted {face} anyway)"
         self.get_logger().info(f"face {face} captured: tilt {tilt:.1f}°, |a| {np.linalg.norm(accel.mean(0)):.3f} "
                                f"m/s²{extra}")
-        if self._next_face() is None:
+        if self._next_face() is None and len(self._positions) == len(FACES):
             self._finish()
         else:
             self._announce()
 
     def _finish(self):
+        if self._stream is not None:
+            # The offline core's still windows (a live capture may start at the slow end of a turn).
+            t, a, g = (np.asarray(x, dtype=float) for x in self._stream)
+            rate = 1.0 / float(np.median(np.diff(t))) if t.size > 1 else 100.0
+            self._captures = refine_positions(a, g, rate, self._captures, min_s=min(2.0, 0.8 * self._hold_s))
         try:
-            fit = fit_six_position(list(self._positions.values()), g=self._gravity,
+            fit = fit_six_position(one_per_face(self._captures), g=self._gravity,
                                    misalignment=self._misalignment, max_face_tilt_deg=self._max_tilt)
         except SensorCalibrationError as exc:
             self._state = "refused"
@@ -245,32 +309,36 @@ class SensorCalibrationNode(Node):
         try:
             write_board_file(path, fit, board_id=board, accel_range_g=ranges[0], gyro_range_dps=ranges[1],
                              firmware_version=self._effective("firmware_version") or "unknown",
-                             segment=self._segment, positions=list(self._positions.values()), gyro_fit=gyro_fit)
+                             segment=self._segment, positions=self._captures, gyro_fit=gyro_fit)
         except (OSError, ValueError) as exc:
             self._state = "refused"
             self._set(f"cannot write {path}: {exc}", "error")
             return
-        self._fit, self._result_path, self._state = fit, path, "done"
+        self._fit, self._gyro_fit, self._result_path, self._state = fit, gyro_fit, path, "done"
         r = fit.residuals
+        warning = gyro_determination_warning(gyro_fit)
         self._set(f"board {board} calibrated ({fit.method}): scale {np.round(fit.accel_scale, 4).tolist()}, "
                   f"offset {np.round(fit.accel_offset_m_s2, 3).tolist()} m/s², gyro bias "
                   f"{np.round(fit.gyro_bias_rad_s, 4).tolist()} rad/s, |a| residual "
-                  f"{r['accel_norm_rms_m_s2']:.4f} m/s² rms; written to {path}")
+                  f"{r['accel_norm_rms_m_s2']:.4f} m/s² rms; written to {path}"
+                  + (f"; WARNING: {warning}" if warning else ""), "warning" if warning else "info")
 
     def _fit_jointly(self, fit):
-        """Accelerometer and gyro together from the faces and the turns between them
+        """Accelerometer and gyro together from all captured positions and the turns between them
         (:func:`sensor_model.fit_jointly`, the fit ``calibrate_board`` makes offline); returns
         ``(fit, summary for the board file)``: the six-position ``fit`` with a nominal gyro
-        when the turns cannot be used (the summary says why)."""
+        when the turns cannot be used (the summary says why; :meth:`_finish` WARNs naming every
+        gyro axis the capture did not determine, and the file and the status list them)."""
         if self._stream is None or len(self._windows) < 2:
-            return fit, {"used": False, "reason": "capture not kept"}
-        t, a, g = (np.asarray(x, dtype=float) for x in self._stream)
-        joint, info = fit_jointly(t, a, g, list(self._positions.values()), g=self._gravity, initial=fit)
+            joint, info = fit, {"used": False, "turns": 0, "reason": "capture not kept",
+                                "poorly_determined_axes": ["x", "y", "z"]}
+        else:
+            t, a, g = (np.asarray(x, dtype=float) for x in self._stream)
+            joint, info = fit_jointly(t, a, g, self._captures, g=self._gravity, initial=fit)
         if info["used"]:
             self.get_logger().info(f"accelerometer and gyro fitted jointly with {info['turns']} turns: gravity "
-                                   f"direction residual {info['direction_residual_rms_deg']:.2f}° rms")
-        else:
-            self.get_logger().warning(f"no gyro correction: {info['reason']}")
+                                   f"direction residual {info['direction_residual_rms_deg']:.2f}° rms, gyro "
+                                   f"scale SD x/y/z {'/'.join(f'{v:.2f}' for v in info['gyro_scale_sd_pct'])} %")
         return joint, info
 
     def _on_restart(self, request, response):

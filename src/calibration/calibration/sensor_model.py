@@ -27,8 +27,16 @@ off it. Fits:
 The gyro bias is the mean over all still samples (Earth rate, 7.3e-5 rad/s, ignored).
 Gyro scale cannot be observed from static positions; :func:`fit_gyro_correction` fits it
 from the turns between them on top of a six-position fit, :func:`fit_jointly` (what
-:func:`calibrate_board` uses) fits the accelerometer, the gyro correction and the faces'
+:func:`calibrate_board` uses) fits the accelerometer, the gyro correction and the positions'
 placement tilts together, which separates tilts from cross-axis terms.
+
+Routines: the lab's is the *rolling* one (README "Sensor calibration"; :func:`rolling_faces`):
+the box rolled over its edges, four quarter-turns about each board axis lying horizontal,
+still on each of 14 faces, so every gyro axis turns 360° where gravity sees it. The older six
+faces (each once, turned the shortest way) are still accepted; the fit uses whatever rotation
+the recording has and reports per axis how well the gyro scale was determined
+(:func:`gyro_determination_warning`). :func:`still_positions` finds every still window (a face
+may repeat), :func:`positions_from_stream` the longest one per face.
 """
 from __future__ import annotations
 
@@ -259,19 +267,103 @@ def still_windows(accel, gyro, rate_hz: float, min_s: float = 2.0, gyro_std_rad_
     return out
 
 
+def still_positions(accel, gyro, rate_hz: float, min_s: float = 2.0) -> list:
+    """Every still window of a continuous calibration recording as a :class:`PositionStats`, in
+    capture order, labelled by the axis that points up (a face can appear several times: the
+    rolling routine comes back to a face after each roll)."""
+    return [PositionStats.from_samples(face_of(np.asarray(accel[i0:i1]).mean(0))[0], accel[i0:i1], gyro[i0:i1],
+                                       (i0, i1))
+            for i0, i1 in still_windows(accel, gyro, rate_hz, min_s)]
+
+
+def refine_positions(accel, gyro, rate_hz: float, positions, min_s: float = 2.0) -> list:
+    """Positions captured live (a hold window cut when the board *became* still, which may hold
+    the slow end of a turn) replaced by the still window :func:`still_windows` finds around each in
+    the kept stream (the one the offline :func:`calibrate_board` uses), when one overlaps at least
+    half of it and shows the same face; otherwise kept as captured. ``accel``/``gyro`` (N, 3)
+    the whole stream the positions' ``window`` index."""
+    accel, gyro = np.asarray(accel, float), np.asarray(gyro, float)
+    found = still_windows(accel, gyro, rate_hz, min_s)
+    out = []
+    for p in positions:
+        best = None
+        if p.window is not None:
+            i0, i1 = p.window
+            overlaps = [(min(i1, b) - max(i0, a), (a, b)) for a, b in found]
+            overlap, best = max(overlaps, default=(0, None))
+            if overlap < 0.5 * (i1 - i0) or face_of(accel[best[0]:best[1]].mean(0))[0] != p.face:
+                best = None
+        out.append(p if best is None else
+                   PositionStats.from_samples(p.face, accel[best[0]:best[1]], gyro[best[0]:best[1]], best))
+    return out
+
+
+def one_per_face(positions) -> list:
+    """The longest window of each face (what :func:`fit_six_position` and :func:`fit_min_max` take)."""
+    best = {}
+    for p in positions:
+        if p.face not in best or p.n > best[p.face].n:
+            best[p.face] = p
+    return list(best.values())
+
+
 def positions_from_stream(accel, gyro, rate_hz: float, min_s: float = 2.0) -> list:
     """Split a continuous six-position recording into :class:`PositionStats`, one per face.
 
     Still windows are labelled by the axis that points up; for a face seen more
-    than once the longest window is kept.
+    than once the longest window is kept (:func:`still_positions` keeps them all).
     """
-    best = {}
-    for i0, i1 in still_windows(accel, gyro, rate_hz, min_s):
-        a = np.asarray(accel[i0:i1])
-        face, _ = face_of(a.mean(0))
-        if face not in best or i1 - i0 > best[face][1] - best[face][0]:
-            best[face] = (i0, i1)
-    return [PositionStats.from_samples(f, accel[i0:i1], gyro[i0:i1], (i0, i1)) for f, (i0, i1) in best.items()]
+    return one_per_face(still_positions(accel, gyro, rate_hz, min_s))
+
+
+def pooled_by_face(positions) -> dict:
+    """face -> one :class:`PositionStats` pooling every window of that face (sample-weighted mean,
+    within-window standard deviation), for the per-face residuals and the board file."""
+    out = {}
+    for f in FACES:
+        ps = [p for p in positions if p.face == f]
+        if not ps:
+            continue
+        n = np.array([p.n for p in ps], dtype=float)
+
+        def mean(attr):
+            return (np.array([getattr(p, attr) for p in ps]) * n[:, None]).sum(0) / n.sum()
+
+        def std(attr):
+            return np.sqrt((np.array([getattr(p, attr) ** 2 for p in ps]) * (n - 1)[:, None]).sum(0)
+                           / max(n.sum() - len(ps), 1.0))
+        out[f] = PositionStats(f, mean("accel_mean"), std("accel_std"), mean("gyro_mean"), std("gyro_std"),
+                               int(n.sum()), ps[0].window if len(ps) == 1 else None)
+    return out
+
+
+def _quat_multiply(a, b):
+    """Hamilton product of scipy-order (x, y, z, w) quaternion arrays ``(..., 4)``."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def _integrated_turns(turns, k=None):
+    """Rotations (scipy, end relative to start, body frame) of several turns at once.
+
+    ``turns`` [(dt (M-1,), omega (M, 3) rad/s)], ``k`` an optional (3, 3) correction applied to
+    omega. Midpoint steps, composed in order by pairwise products (log2 M vectorised passes,
+    the same product as a sample-by-sample loop up to rounding)."""
+    from scipy.spatial.transform import Rotation
+    length = max(len(dt) for dt, _ in turns)
+    q = np.zeros((len(turns), length, 4))
+    q[..., 3] = 1.0
+    for i, (dt, w) in enumerate(turns):
+        if k is not None:
+            w = w @ k.T
+        q[i, :len(dt)] = Rotation.from_rotvec(0.5 * (w[1:] + w[:-1]) * dt[:, None]).as_quat()
+    while q.shape[1] > 1:
+        if q.shape[1] % 2:
+            q = np.concatenate([q, np.tile([0.0, 0.0, 0.0, 1.0], (q.shape[0], 1, 1))], axis=1)
+        q = _quat_multiply(q[:, 0::2], q[:, 1::2])
+    return Rotation.from_quat(q[:, 0])
 
 
 def _integrated_turn(dt, omega):
@@ -362,50 +454,68 @@ TURN_DIRECTION_SD_RAD = np.radians(0.2)
 # 0.24 mg/LSB, DLPF-correlated samples, non-linearity).
 FACE_MEAN_FLOOR_M_S2 = 2e-3
 MIN_PLACEMENT_TILT_SD_RAD = np.radians(0.2)
+MAX_PLACEMENT_TILT_SD_RAD = np.radians(2.0)
+PLACEMENT_PRIOR_ITERATIONS = 4
 # A joint fit whose χ² exceeds this quantile is refused (1 in 1000 good recordings would be).
 CHI2_REFUSAL_QUANTILE = 0.999
 
 
+# A gyro axis whose scale the fit determined no better than this (posterior SD, %) was not turned
+# enough while lying horizontal: the board file says so and the operator is warned. The prior is
+# DATASHEET_SCALE_SD (1.5 %); 0.3 % is what a 360° roll about the axis gives with margin (~0.1 %),
+# and below the scale residual that still cost the worst simulated subject ankle accuracy (issue #6).
+GYRO_SCALE_SD_WARN_PCT = 0.3
+
+
 def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_S2, initial: SensorFit = None,
                 min_turns: int = 4, max_residual_deg: float = None) -> tuple:
-    """Accelerometer and gyro calibration in one maximum a posteriori fit of a six-position recording
-    whose positions are held by hand (placement tilts unknown) and turned between (the turns give
-    the gyro scale/cross-axis, after Fong et al. 2008 and Tedaldi et al. 2014).
+    """Accelerometer and gyro calibration in one maximum a posteriori fit of a calibration recording
+    (rolling routine or six faces) whose positions are held by hand (placement tilts unknown) and
+    turned between (the turns give the gyro scale/cross-axis, after Fong et al. 2008 and Tedaldi et
+    al. 2014).
 
     Unknowns: accelerometer offset ``o`` (3) and matrix ``A`` (9), gyro correction ``K`` (9), and
     the true gravity direction of every still position, i.e. its two tilt angles off the nominal
-    face (2 per face). Observations: the face means ``u_i = g·A·n_i + o`` (3 per face, standard
-    error of the mean from the samples); for every turn between consecutive positions, the
-    gravity direction of the first position turned by the gyro (integrated with ``K``, bias
-    interpolated between the still means) must be that of the next (2 each). Priors: the
-    datasheet's spread of ``A − I`` and ``K − I`` (:data:`DATASHEET_SCALE_SD`,
+    face (2 per position; a face visited twice is two positions). Observations: the position means
+    ``u_i = g·A·n_i + o`` (3 each, standard error of the mean from the samples); for every turn
+    between consecutive positions, the gravity direction of the first position turned by the gyro
+    (integrated with ``K``, bias interpolated between the still means) must be that of the next (2
+    each). Priors: the datasheet's spread of ``A − I`` and ``K − I`` (:data:`DATASHEET_SCALE_SD`,
     :data:`DATASHEET_CROSS_AXIS_SD`) and the placement scatter of the tilts (estimated from the
     faces by :func:`fit_six_position`, at least 0.2°). Why: a tilt δ moves the reading of an
     axis lying horizontal by g·δ, exactly like a cross-axis term, so the faces alone cannot tell
-    the two apart (18 readings, 24 unknowns); the turns tie the six directions together through
-    the gyro, and the gyro gets gravity directions that are not biased by the accelerometer's
-    unresolved cross-axis terms. A rotation common to both sensors stays unobservable (fixed by
+    the two apart; the turns tie the directions together through the gyro. A turn about an axis
+    observes that axis's gyro scale only as far as the axis lay off vertical (a turn about gravity
+    moves no gravity direction), so which gyro entries are determined depends on the routine: the
+    rolling routine turns every axis 360° while horizontal; the six-face routine's shortest turns
+    can leave an axis barely turned. The fit reports, per axis, the posterior standard deviation
+    of the gyro scale (``gyro_scale_sd_pct``, from the Gauss-Newton covariance; the prior's 1.5 %
+    means the data said nothing) and lists in ``poorly_determined_axes`` those above
+    :data:`GYRO_SCALE_SD_WARN_PCT`. A rotation common to both sensors stays unobservable (fixed by
     the priors near the board's faces); the anatomical calibration absorbs it.
 
     ``t`` (N,) s, ``accel_nominal``/``gyro_nominal`` (N, 3) m/s², rad/s of the one continuous
-    recording the ``positions`` (with their ``window``) come from; ``initial`` the
-    :func:`fit_six_position` result (computed if None: its checks refuse bad faces). Returns
-    ``(fit, info)``: ``info['used']`` False (and ``fit`` the six-position one, gyro nominal)
-    with a ``reason`` when fewer than ``min_turns`` turns are usable or the fit leaves the
-    turns more than ``max_residual_deg`` (default :data:`MAX_GYRO_FIT_RESIDUAL_DEG`) rms off.
-    ``info`` also holds the turn residuals and the standard errors (%, from the fit's
-    covariance) of the largest accelerometer cross-axis and gyro correction entries.
+    recording the ``positions`` (with their ``window``; any number per face, e.g.
+    :func:`still_positions`) come from; ``initial`` the :func:`fit_six_position` result (computed
+    from the longest window per face if None: its checks refuse bad faces). Returns ``(fit,
+    info)``: ``info['used']`` False (and ``fit`` the six-position one, gyro nominal, every axis
+    poorly determined) with a ``reason`` when fewer than ``min_turns`` turns are usable or the fit
+    leaves the turns more than ``max_residual_deg`` (default :data:`MAX_GYRO_FIT_RESIDUAL_DEG`)
+    rms off. ``info`` also holds the turn residuals and the standard errors (%) of the
+    accelerometer cross-axis and gyro correction entries.
     """
     from scipy.optimize import least_squares
     from scipy.stats import chi2
     if max_residual_deg is None:
         max_residual_deg = MAX_GYRO_FIT_RESIDUAL_DEG
     if initial is None:
-        initial = fit_six_position(positions, g=g)
+        initial = fit_six_position(one_per_face(positions), g=g)
     t = np.asarray(t, dtype=float)
     accel_nominal, gyro_nominal = np.asarray(accel_nominal, float), np.asarray(gyro_nominal, float)
+    prior_scale = [100 * DATASHEET_SCALE_SD] * 3
     if any(p.window is None for p in positions):
-        return initial, {"used": False, "turns": 0, "reason": "positions without their window in the recording"}
+        return initial, _not_determined({"used": False, "turns": 0,
+                                         "reason": "positions without their window in the recording"})
     pos = sorted(positions, key=lambda p: p.window[0])
     m = len(pos)
     u = np.array([p.accel_mean for p in pos])                                     # (m, 3)
@@ -413,7 +523,7 @@ def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_
     n0 = np.array([face_vector(p.face) for p in pos])
     perp = np.array([_perpendicular_axes(n) for n in n0])                          # (m, 2, 3)
     dt_nom = float(np.median(np.diff(t)))
-    turns = []
+    turns, turn_from = [], []
     for ia in range(m - 1):
         (a0, a1), (b0, b1) = pos[ia].window, pos[ia + 1].window
         i0, i1 = a1 - 1, b0 + 1
@@ -422,13 +532,20 @@ def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_
         ba, bb = gyro_nominal[a0:a1].mean(0), gyro_nominal[b0:b1].mean(0)
         s = (t[i0:i1] - t[i0]) / (t[i1 - 1] - t[i0])
         w = gyro_nominal[i0:i1] - (1.0 - s)[:, None] * ba - s[:, None] * bb
-        turns.append((ia, np.diff(t[i0:i1]), w))
-    info = {"method": "joint", "turns": len(turns), "used": len(turns) >= min_turns}
+        turns.append((np.diff(t[i0:i1]), w))
+        turn_from.append(ia)
+    turn_from = np.array(turn_from, dtype=int)
+    info = {"method": "joint", "positions": m, "turns": len(turns), "used": len(turns) >= min_turns}
     if not info["used"]:
         info["reason"] = f"{len(turns)} usable turns between the faces"
-        return initial, info
-    tilt_sd = max(np.radians(initial.residuals.get("placement_tilt_rms_deg", 0.0)), MIN_PLACEMENT_TILT_SD_RAD)
+        return initial, _not_determined(info)
     prior_sd = np.where(np.eye(3, dtype=bool), DATASHEET_SCALE_SD, DATASHEET_CROSS_AXIS_SD).ravel()
+    # The placement scatter (the tilts' prior) starts from the six faces' estimate, which is rough
+    # (one opposite-face pair per axis). Too small, it pulls every tilt to its nominal face and
+    # fails the χ² check although the data are good; so while the fitted tilts' rms exceeds the
+    # prior by more than 10 % the fit is repeated with that rms (empirical Bayes, increasing only:
+    # shrinkage keeps the fitted rms below a prior that is large enough).
+    tilt_sd = max(np.radians(initial.residuals.get("placement_tilt_rms_deg", 0.0)), MIN_PLACEMENT_TILT_SD_RAD)
 
     def unpack(p):
         tilts = p[21:].reshape(m, 2)
@@ -437,20 +554,27 @@ def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_
             n / np.linalg.norm(n, axis=1, keepdims=True)
 
     def turn_errors(k, n):
-        return [_integrated_turn(dt, w @ k.T).inv().apply(n[ia]) - n[ia + 1] for ia, dt, w in turns]
+        return _integrated_turns(turns, k).inv().apply(n[turn_from]) - n[turn_from + 1]
 
     def residuals(p):
         o, a, k, n = unpack(p)
         return np.concatenate([((u - (g * n @ a.T + o)) / sigma).ravel(), p[3:12] / prior_sd,
                                p[12:21] / prior_sd, p[21:] / tilt_sd,
-                               np.concatenate(turn_errors(k, n)) / TURN_DIRECTION_SD_RAD])
+                               turn_errors(k, n).ravel() / TURN_DIRECTION_SD_RAD])
 
     p0 = np.zeros(21 + 2 * m)
     p0[:3] = initial.accel_offset_m_s2
     p0[3:12] = (np.linalg.inv(initial.accel_correction) - np.eye(3)).ravel()
     sol = least_squares(residuals, p0, method="lm")
+    for _ in range(PLACEMENT_PRIOR_ITERATIONS):
+        fitted = float(np.sqrt(np.mean(sol.x[21:] ** 2)))
+        if fitted <= 1.1 * tilt_sd:
+            break
+        tilt_sd = min(fitted, MAX_PLACEMENT_TILT_SD_RAD)
+        sol = least_squares(residuals, sol.x, method="lm")
+    info["placement_tilt_prior_deg"] = float(np.degrees(tilt_sd))
     o, a, k, n = unpack(sol.x)
-    turn_err = np.array(turn_errors(k, n))
+    turn_err = turn_errors(k, n)
     info["direction_residual_rms_deg"] = float(np.degrees(np.sqrt(np.mean(np.sum(turn_err ** 2, 1)) / 2.0)))
     info["face_residual_rms_m_s2"] = float(np.sqrt(np.mean((u - (g * n @ a.T + o)) ** 2)))
     info["face_tilt_rms_deg"] = float(np.degrees(np.sqrt(np.mean(sol.x[21:] ** 2))))
@@ -464,15 +588,20 @@ def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_
         info.update(used=False, reason=f"turns not explained ({info['direction_residual_rms_deg']:.2f}° rms, "
                                        f"χ² {info['chi2']:.0f} > {info['chi2_limit']:.0f} for {n_obs} readings): "
                                        f"handled with gaps or knocks")
-        return initial, info
-    # Standard errors from the Gauss-Newton covariance (residuals are in units of their SD).
+        return initial, _not_determined(info)
+    # Standard errors from the Gauss-Newton covariance (residuals are in units of their SD), i.e.
+    # the posterior's: an entry the data do not constrain keeps its prior SD.
     cov = np.linalg.pinv(sol.jac.T @ sol.jac)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     off = ~np.eye(3, dtype=bool).ravel()
     info["accel_cross_axis_se_max_pct"] = float(100 * se[3:12][off].max())
     info["accel_scale_se_max_pct"] = float(100 * se[3:12][~off].max())
     info["gyro_correction_se_max_pct"] = float(100 * se[12:21].max())
-    by_face = {p.face: p for p in positions}
+    info["gyro_scale_sd_pct"] = [float(100 * se[12 + 4 * j]) for j in range(3)]
+    info["gyro_cross_axis_sd_pct"] = (100 * se[12:21].reshape(3, 3)).round(4).tolist()
+    info["poorly_determined_axes"] = [ax for ax, sd in zip("xyz", info["gyro_scale_sd_pct"])
+                                      if sd > GYRO_SCALE_SD_WARN_PCT]
+    by_face = pooled_by_face(positions)
     fit = SensorFit(o, np.linalg.inv(a), _gyro_bias(by_face), "least-squares-joint", gyro_correction=k)
     fit.residuals = _residuals(fit, by_face, g)
     fit.residuals["placement_tilt_rms_deg"] = info["face_tilt_rms_deg"]
@@ -482,15 +611,75 @@ def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_
     return fit, info
 
 
+def _not_determined(info):
+    """``info`` of a fit that left the gyro nominal: every axis's scale is only known to the datasheet."""
+    info["gyro_scale_sd_pct"] = [100 * DATASHEET_SCALE_SD] * 3
+    info["poorly_determined_axes"] = ["x", "y", "z"]
+    return info
+
+
+def gyro_determination_warning(info) -> str:
+    """A one-line warning naming the gyro axes whose scale the calibration did not determine
+    (``info`` from :func:`fit_jointly`), or '' when every axis is determined."""
+    axes = info.get("poorly_determined_axes", ["x", "y", "z"])
+    if not axes:
+        return ""
+    sds = info.get("gyro_scale_sd_pct", [100 * DATASHEET_SCALE_SD] * 3)
+    detail = ", ".join(f"{ax} ±{sds['xyz'.index(ax)]:.2f} %" for ax in axes)
+    why = f"no gyro correction ({info['reason']})" if not info.get("used") else "axis not turned enough"
+    return (f"gyro scale poorly determined on axis {'/'.join(axes)} ({detail}; limit "
+            f"{GYRO_SCALE_SD_WARN_PCT:g} %): {why}; redo the rolling routine (four quarter-turns about "
+            f"each board axis lying horizontal)")
+
+
+# The rolling routine (README "Sensor calibration"): the box starts z_up and is rolled over its
+# edges, ROLLING_QUARTER_TURNS quarter-turns about x, then about y (plus one to lay z horizontal),
+# then about z, each +90° about the board axis (right hand): the faces it shows, in order.
+ROLLING_QUARTER_TURNS = 4
+
+
+def quarter_turn_axis(face_from: str, face_to: str):
+    """The board axis ('x', 'y', 'z') a quarter-turn from ``face_from`` onto ``face_to`` rolls
+    about (the one perpendicular to both up axes), or None if the two are not 90° apart."""
+    a, b = face_from[0], face_to[0]
+    if a == b:
+        return None
+    return next(ax for ax in "xyz" if ax not in (a, b))
+
+
+def rolled_face(face: str, axis: str) -> str:
+    """The face up after rolling the board +90° about its own ``axis`` from ``face`` up."""
+    k = _AXIS[axis]
+    angle = -np.pi / 2     # the up vector, seen from the board, turns the other way
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = (k + 1) % 3, (k + 2) % 3
+    up = face_vector(face)
+    new = up.copy()
+    new[i], new[j] = c * up[i] - s * up[j], s * up[i] + c * up[j]
+    m = int(np.argmax(np.abs(new)))
+    return f"{'xyz'[m]}_{'up' if new[m] > 0 else 'down'}"
+
+
+def rolling_faces() -> list:
+    """The faces of the rolling routine in order (14: start and after each of the 13 rolls)."""
+    faces = ["z_up"]
+    for axis in "x" * ROLLING_QUARTER_TURNS + "y" * (ROLLING_QUARTER_TURNS + 1) + "z" * ROLLING_QUARTER_TURNS:
+        faces.append(rolled_face(faces[-1], axis))
+    return faces
+
+
 def calibrate_board(t, accel_nominal, gyro_nominal, rate_hz: float, g: float = GRAVITY_M_S2):
-    """The once-per-board calibration from one continuous six-position recording at nominal
-    scale (``t`` (N,) s, ``accel_nominal``/``gyro_nominal`` (N, 3)): the still faces
-    (:func:`positions_from_stream`), :func:`fit_six_position` (which refuses bad faces), then
-    the accelerometer and gyro together from the faces and the turns between them
-    (:func:`fit_jointly`). When the turns cannot be used the six-position fit stands with a
-    nominal gyro scale. Returns ``(fit, positions, gyro_fit_summary)``, what
-    :func:`calibration.board_file.write_board_file` takes."""
-    positions = positions_from_stream(accel_nominal, gyro_nominal, rate_hz)
+    """The once-per-board calibration from one continuous recording at nominal scale (``t`` (N,)
+    s, ``accel_nominal``/``gyro_nominal`` (N, 3)) of the rolling routine (or the older six faces):
+    every still position (:func:`still_positions`), :func:`fit_six_position` on the longest window
+    of each face (which refuses bad or missing faces), then the accelerometer and gyro together
+    from all the positions and the turns between them (:func:`fit_jointly`). When the turns cannot
+    be used the six-position fit stands with a nominal gyro scale. Returns ``(fit, positions,
+    gyro_fit_summary)`` (``positions`` one per face), what
+    :func:`calibration.board_file.write_board_file` takes; :func:`gyro_determination_warning` of the
+    summary names any gyro axis the recording did not determine."""
+    every = still_positions(accel_nominal, gyro_nominal, rate_hz)
+    positions = one_per_face(every)
     initial = fit_six_position(positions, g=g)
-    fit, gyro_fit = fit_jointly(t, accel_nominal, gyro_nominal, positions, g=g, initial=initial)
+    fit, gyro_fit = fit_jointly(t, accel_nominal, gyro_nominal, every, g=g, initial=initial)
     return fit, positions, gyro_fit

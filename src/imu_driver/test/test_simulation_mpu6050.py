@@ -1,4 +1,4 @@
-"""The MPU-6050 model: counts, ranges, noise, errors, clocks, six-position recordings, CSV."""
+"""The MPU-6050 model: counts, ranges, noise, errors, clocks, sensor-calibration routines, CSV."""
 import math
 
 import numpy as np
@@ -109,6 +109,33 @@ def test_six_position_recording_shows_gravity_on_each_face():
     # The board is handled (turned) between faces.
     moving = np.abs(rec.gyro_counts.astype(float)).max(axis=1) / 131.0 > 20.0
     assert moving.sum() > 100
+
+
+def test_rolling_routine_turns_every_axis_a_full_turn_while_horizontal():
+    model = Mpu6050Model(accel_range_g=8, gyro_range_dps=1000, seed=6)
+    rec = model.simulate_rolling(seed=4, segment="thigh_l", gravity_mps2=9.81)
+    assert rec.routine == "rolling" and len(rec.faces) == 14
+    labels = [f[0] for f in rec.faces]
+    assert labels[0] == "+z" and sorted(set(labels)) == ["+x", "+y", "+z", "-x", "-y", "-z"]
+    e = model.errors("thigh_l")
+    a_si, _ = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
+    for label, i0, i1 in rec.faces:
+        axis, sign = "xyz".index(label[1]), 1.0 if label[0] == "+" else -1.0
+        up_board = rec.board_in_world[i0].inv().apply([0, 0, 9.81])
+        assert sign * up_board[axis] > 9.75                               # nearly level
+        assert np.allclose(a_si[i0:i1].mean(axis=0), e.accel_matrix @ up_board + e.accel_offset_mps2, atol=0.01)
+    # The true body rates (from the orientation): every board axis turns >= 360° while it lies
+    # within 30° of horizontal, and the turns stay within the gyro's range.
+    dt = 1.0 / rec.rate_hz
+    rate = (rec.board_in_world[:-1].inv() * rec.board_in_world[1:]).as_rotvec() / dt
+    up = rec.board_in_world[:-1].inv().apply([0.0, 0.0, 1.0])
+    for k in range(3):
+        horizontal = np.abs(up[:, k]) < 0.5
+        assert np.degrees(np.sum(np.abs(rate[horizontal, k])) * dt) > 355.0
+    assert np.degrees(np.abs(rate).max()) < 0.5 * model.gyro_range_dps
+    # 13 rolls of 1.5 s, each mostly faster than 20 °/s.
+    moving = np.abs(rate).max(axis=1) > math.radians(20.0)
+    assert 13 * 100 < moving.sum() < 13 * 150
 
 
 def test_ground_truth_csv_round_trip(tmp_path, session):

@@ -58,11 +58,12 @@ def _progress_line(rig, mon, n_segments, wall_s):
 
 def calibrate_simulated_boards(directory, segments, board_ids, seed, rate_hz, accel_range_g=8, gyro_range_dps=1000,
                                local_gravity_mps2=9.81):
-    """The lab's once-per-board step, on the simulated boards: six-position recordings
-    (``Mpu6050Model.simulate_six_position``) fitted by ``calibration.sensor_model`` and
-    written as ``board_<id>.yaml``, the files the bridges apply."""
+    """The lab's once-per-board step, on the simulated boards: the rolling routine
+    (``Mpu6050Model.simulate_rolling``, src/calibration/README.md) fitted by
+    ``calibration.sensor_model`` and written as ``board_<id>.yaml``, the files the bridges
+    apply. A board whose gyro scale the recording did not determine is warned on stderr."""
     from calibration.board_file import write_board_file
-    from calibration.sensor_model import calibrate_board
+    from calibration.sensor_model import calibrate_board, gyro_determination_warning
     from imu_driver.firmware import mpu6050
     from imu_driver.simulation import Mpu6050Model
 
@@ -71,9 +72,12 @@ def calibrate_simulated_boards(directory, segments, board_ids, seed, rate_hz, ac
                          dlpf_cfg=mpu6050.dlpf_for_rate(int(round(rate_hz))), sync=True, seed=seed)
     os.makedirs(directory, exist_ok=True)
     for seg in segments:
-        rec = model.simulate_six_position(seed=seed, segment=seg, gravity_mps2=local_gravity_mps2)
+        rec = model.simulate_rolling(seed=seed, segment=seg, gravity_mps2=local_gravity_mps2)
         accel, gyro = model.counts_to_si(rec.accel_counts, rec.gyro_counts)
         fit, positions, gyro_fit = calibrate_board(rec.t, accel, gyro, rec.rate_hz, g=local_gravity_mps2)
+        warning = gyro_determination_warning(gyro_fit)
+        if warning:
+            print(f"warning: board {board_ids[seg]} ({seg}): {warning}", file=sys.stderr)
         write_board_file(os.path.join(directory, f"board_{board_ids[seg]}.yaml"), fit, board_ids[seg],
                          accel_range_g, gyro_range_dps, segment=seg, positions=positions, gyro_fit=gyro_fit)
 
@@ -179,7 +183,7 @@ def main(args=None) -> None:
                       channel=f"marcha-demo-{os.getpid()}",
                       sensor_calibration_dir=os.path.join(out, "boards"))
 
-    print(f"  sensor calibration of the simulated boards (six positions each) -> {cfg.sensor_calibration_dir}/",
+    print(f"  sensor calibration of the simulated boards (rolling routine each) -> {cfg.sensor_calibration_dir}/",
           flush=True)
     calibrate_simulated_boards(cfg.sensor_calibration_dir, segs, cfg.board_ids, ns.seed, ns.rate)
 

@@ -38,6 +38,9 @@ DLPF_GYRO_HZ = (256.0, 188.0, 98.0, 42.0, 20.0, 10.0, 5.0)
 ACCEL_NOISE_G_PER_RTHZ = 400e-6
 GYRO_NOISE_DPS_PER_RTHZ = 0.005
 INT16_MIN, INT16_MAX = -32768, 32767
+# The rolling sensor-calibration routine (src/calibration/README.md), as quarter-turns
+# (board axis 0/1/2 = x/y/z, sign of the turn) from +z up: 4 about x, 5 about y, 4 about z.
+ROLLING_ROUTINE = ((0, 1),) * 4 + ((1, 1),) * 5 + ((2, 1),) * 4
 
 
 @dataclass(frozen=True)
@@ -71,11 +74,12 @@ class BoardErrors:
 
 @dataclass
 class SixPositionRecording:
-    """Raw counts of the six-position calibration of one board.
+    """Raw counts of a sensor-calibration routine of one board (six-position or rolling).
 
     ``t`` (N,) s; ``accel_counts``/``gyro_counts`` (N, 3) int16; ``faces`` list of
-    ``(label, start_idx, end_idx)`` of the still windows, label like '+z' = that board
-    axis pointing up; ``board_in_world`` Rotation (N) the board's true orientation;
+    ``(label, start_idx, end_idx)`` of the still windows in capture order, label like
+    '+z' = that board axis pointing up (repeated in the rolling routine); ``board_in_world``
+    Rotation (N) the board's true orientation;
     ``noise_seed`` for :meth:`Mpu6050Model.true_gyro_bias` of this recording.
     """
     t: np.ndarray
@@ -86,6 +90,7 @@ class SixPositionRecording:
     board_in_world: Rotation
     segment: str
     noise_seed: int = 0
+    routine: str = "six-position"   # or "rolling" (Mpu6050Model.simulate_rolling)
 
 
 class Mpu6050Model:
@@ -231,15 +236,17 @@ class Mpu6050Model:
         a, w = self.measure_si(t, acc, gyr, segment, noise_seed=noise_seed)
         return self.si_to_counts(a, w)
 
-    # ------------------------------------------------------------------ six-position
+    # ------------------------------------------------------------------ sensor-calibration routines
     def simulate_six_position(self, rate_hz: float = 100.0, seconds_per_face: float = 5.0, seed: int = 0,
                               segment: str = "pelvis", gravity_mps2: float = 9.81,
                               handling_s: float = 3.0) -> SixPositionRecording:
-        """Raw counts of the board on ``segment`` held still on its six faces in turn.
+        """Raw counts of the board on ``segment`` held still on its six faces in turn (the old routine).
 
         Order +z, -z, +x, -x, +y, -y up; each face tilted by up to ~1° (a hand against a
         box), ``seconds_per_face`` still, then ``handling_s`` of smooth turning (with a
-        little hand tremor) to the next face. ``seed`` seeds the handling and noise.
+        little hand tremor) to the next face, the shortest way. ``seed`` seeds the handling
+        and noise. The shortest turns leave some gyro axes barely turned (the gyro's scale on
+        them is then not observable): :meth:`simulate_rolling` is the routine the lab uses.
         """
         rng = np.random.default_rng([int(seed), zlib.crc32(segment.encode()), 6])
         up = {"+z": [0, 0, 1], "-z": [0, 0, -1], "+x": [1, 0, 0], "-x": [-1, 0, 0],
@@ -250,10 +257,54 @@ class Mpu6050Model:
             tilt = Rotation.from_rotvec(np.radians(rng.normal(0.0, 0.5, 3)) * [1, 1, 0])
             yaw = Rotation.from_euler("z", rng.uniform(-np.pi, np.pi))
             poses.append((label, yaw * tilt * base))
+        return self._handled_recording(poses, rate_hz, seconds_per_face, handling_s, rng, seed, segment,
+                                       gravity_mps2, routine="six-position")
+
+    def simulate_rolling(self, rate_hz: float = 100.0, seconds_per_face: float = 4.0, seed: int = 0,
+                         segment: str = "pelvis", gravity_mps2: float = 9.81, roll_s: float = 1.5,
+                         box_half_m: float = 0.03) -> SixPositionRecording:
+        """Raw counts of the board on ``segment`` in its box, rolled along a table over its edges.
+
+        The rolling routine (``src/calibration/README.md``): start +z up; four quarter-turns
+        about the board's x axis (x horizontal, the box tips over an edge each time:
+        +z, +y, -z, -y, +z up), four about y (+z, -x, -z, +x, +z), one more about y (-x up,
+        so z lies horizontal), four about z (-x, +y, +x, -y, -x): 13 rolls, 14 still faces,
+        every gyro axis turned through 360° while lying horizontal, so the accelerometer
+        sees the start, intermediate and end angles of every roll through gravity.
+
+        The same hand as :meth:`simulate_six_position`: each placement tilted ~0.7° off
+        level and its heading ~2° off the roll line, ``seconds_per_face`` still, each roll
+        ``roll_s`` with a minimum-jerk profile, a ~2° wobble of the roll axis, tremor 0.3° at
+        8 Hz and a few cm of hand translation; the box (half size ``box_half_m``) pivots
+        on its edge, so its centre follows the arc of the roll (in the accelerometer).
+        ``faces`` labels the 14 still windows (labels repeat).
+        """
+        rng = np.random.default_rng([int(seed), zlib.crc32(segment.encode()), 7])
+        nominal = [Rotation.from_euler("z", rng.uniform(-np.pi, np.pi))]
+        for axis, sign in ROLLING_ROUTINE:
+            nominal.append(nominal[-1] * Rotation.from_rotvec(sign * np.pi / 2 * np.eye(3)[axis]))
+        poses = []
+        for base in nominal:
+            up_body = base.inv().apply([0.0, 0.0, 1.0])
+            k = int(np.argmax(np.abs(up_body)))
+            label = f"{'+' if up_body[k] > 0 else '-'}{'xyz'[k]}"
+            tilt = Rotation.from_rotvec(np.radians(rng.normal(0.0, 0.5, 3)) * [1, 1, 0])
+            yaw = Rotation.from_euler("z", np.radians(rng.normal(0.0, 2.0)))
+            poses.append((label, yaw * tilt * base))
+        return self._handled_recording(poses, rate_hz, seconds_per_face, roll_s, rng, seed, segment,
+                                       gravity_mps2, routine="rolling", wobble_deg=2.0, box_half_m=box_half_m)
+
+    def _handled_recording(self, poses, rate_hz, seconds_per_face, handling_s, rng, seed, segment, gravity_mps2,
+                           routine, wobble_deg=0.0, box_half_m=0.0) -> SixPositionRecording:
+        """Still on each of ``poses`` [(label, board_in_world)], turned the shortest way (minimum jerk,
+        plus a smooth wobble of ``wobble_deg`` off the turn axis) to the next; with
+        ``box_half_m`` the board's centre pivots about the box's lower leading edge during each turn
+        (a roll). Hand tremor and translation during the handling; counts through the board's model."""
         dt = 1.0 / rate_hz
         n_face = int(round(seconds_per_face * rate_hz))
         n_move = int(round(handling_s * rate_hz))
         quats, faces, cursor = [], [], 0
+        arcs = []          # (i0, i1, pivot offset from the centre, world rotation of the turn so far)
         for i, (label, pose) in enumerate(poses):
             quats.append(np.repeat(pose.as_quat()[None], n_face, axis=0))
             faces.append((label, cursor, cursor + n_face))
@@ -262,9 +313,19 @@ class Mpu6050Model:
                 u = np.arange(1, n_move + 1) / (n_move + 1)
                 s = u * u * u * (10 + u * (-15 + 6 * u))
                 rel = (pose.inv() * poses[i + 1][1]).as_rotvec()
-                quats.append((pose * Rotation.from_rotvec(np.outer(s, rel))).as_quat())
+                turn = pose * Rotation.from_rotvec(np.outer(s, rel))
+                if wobble_deg:
+                    wob = np.radians(rng.normal(0.0, wobble_deg, 3))
+                    wob -= rel * (wob @ rel) / max(rel @ rel, 1e-12)       # off the turn axis only
+                    turn = turn * Rotation.from_rotvec(np.outer(np.sin(np.pi * u), wob))
+                quats.append(turn.as_quat())
+                if box_half_m:
+                    w = pose.apply(rel) / max(np.linalg.norm(rel), 1e-12)   # world roll axis (horizontal)
+                    d = np.cross(w, [0.0, 0.0, 1.0])                        # the top tips this way
+                    d /= max(np.linalg.norm(d), 1e-12)
+                    arcs.append((cursor, cursor + n_move, box_half_m * (d - [0.0, 0.0, 1.0]),
+                                 turn * pose.inv()))
                 cursor += n_move
-        # Internal rate for derivatives: 10x oversampled orientation via the same profile.
         q = np.vstack(quats)
         n = q.shape[0]
         t = np.arange(n) * dt
@@ -281,6 +342,17 @@ class Mpu6050Model:
         tremor = np.radians(0.3) * env[:, None] * np.sin(2 * np.pi * 8.0 * t[:, None] + rng.uniform(0, 6.3, 3))
         board = board * Rotation.from_rotvec(tremor)
         pos = 0.03 * env[:, None] * np.sin(2 * np.pi * 0.4 * t[:, None] + rng.uniform(0, 6.3, 3))
+        # Rolling over an edge: the centre turns about the pivot, c = p + R(c0 − p), then rests 2h on.
+        centre = np.zeros(3)
+        roll = np.zeros((n, 3))
+        prev = 0
+        for i0, i1, to_pivot, rot in arcs:
+            roll[prev:i0] = centre
+            roll[i0:i1] = centre + to_pivot - rot.apply(to_pivot)
+            centre = roll[i1 - 1]
+            prev = i1
+        roll[prev:] = centre
+        pos = pos + roll
         gyro = np.zeros((n, 3))
         gyro[1:-1] = (board[:-2].inv() * board[2:]).as_rotvec() / (2 * dt)
         acc_world = np.zeros((n, 3))
@@ -290,4 +362,4 @@ class Mpu6050Model:
         ac, gc = self.si_to_counts(a, w)
         return SixPositionRecording(t=t, rate_hz=float(rate_hz), accel_counts=ac, gyro_counts=gc,
                                     faces=faces, board_in_world=board, segment=segment,
-                                    noise_seed=int(seed) + 1_000_003)
+                                    noise_seed=int(seed) + 1_000_003, routine=routine)
