@@ -7,7 +7,7 @@
 
 Per subject (seeded): ``imu_driver.simulation`` draws a body, sensor mountings and
 MPU-6050 boards, and performs the calibration protocol then walks (turns, standing bouts).
-Each board is sensor-calibrated from its own simulated six-position recording
+Each board is sensor-calibrated from its own simulated rolling-routine recording
 (``calibration.sensor_model``, as in the lab), the raw session is written as a rosbag2
 MCAP bag of ``<segment>/imu/data_raw``, and ``validation.pipeline`` (the cores the live
 nodes run: calibration with automatic phase detection, EKF, joint angles) reprocesses it.

@@ -8,7 +8,7 @@ Per subject (``imu_driver.simulation``): ``draw_subject`` (random body, protocol
 and mountings: ±30° per axis times one of the 24 axis permutations), the calibration
 protocol on all seven segments, and, with ``--signals measured`` (default), each
 board's MPU-6050 errors, noise, DLPF and quantisation (``Mpu6050Model``). Each board
-is first sensor-calibrated from its own simulated six-position recording
+is first sensor-calibrated from its own simulated rolling-routine recording
 (``calibration.sensor_model``), as in the lab. Then ``calibration.anatomical.calibrate``
 with phases detected from the data. Error of the recovered q_segment_sensor against
 the truth, split by ``imu_driver.rotations.inclination_heading_error_deg`` into
@@ -28,7 +28,7 @@ with the spatial one), ``wls-spatial`` (relative headings on spatial rates: the 
 mean of the bow's ω), ``bow-rotvec`` (rotation-vector axis), ``bow+squat`` (the previous
 release), ``hip-line-gyro``/``hip-line-accel`` (level hip line from either), ``hip-line``
 (the default). ``--board-gyro matrix`` (the default) also applies each board's gyro
-scale/cross-axis correction fitted from the six-position turns
+scale/cross-axis correction fitted from the rolling routine's quarter-turns
 (``sensor_model.calibrate_board``), as the board files carry it and the bridge
 applies it; ``bias`` leaves it out (the previous release).
 """
@@ -56,7 +56,7 @@ from imu_driver.simulation import Mpu6050Model, draw_subject, simulate_session  
 
 
 def measured_signals(session, model, seed, board_gyro="matrix"):
-    """Each board's signals after its own six-position calibration: ``board_gyro`` 'matrix' (also
+    """Each board's signals after its own sensor calibration (rolling routine): ``board_gyro`` 'matrix' (also
     the gyro correction from the turns between faces, what the bridge applies) or 'bias'."""
     gyro, accel = {}, {}
     for seg in session.segments:
@@ -230,7 +230,7 @@ def main():
     ap.add_argument("--compare", action="store_true", help="also score the evaluated heading methods")
     ap.add_argument("--board-gyro", choices=("bias", "matrix"), default="matrix",
                     help="board calibration of the gyro: the bias and the scale/cross-axis matrix from the "
-                         "six-position turns (what the bridge applies), or the bias only (previous release)")
+                         "routine's quarter-turns (what the bridge applies), or the bias only (previous release)")
     args = ap.parse_args()
     scores = {}
     inc = {s: [] for s in SEGMENTS}
