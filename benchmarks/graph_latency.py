@@ -22,7 +22,7 @@ inside one process). Dropped = instants missing (no message, or a NaN angle) bet
 first and the last fully valid instant. Latency is given over every valid instant and, as
 "steady", from 1 s after the first one on: the first instants after the calibration is
 accepted carry what queued while it was accepted and every EKF resolved its heading
-offset (composed: ~20-30 ms of one executor; the solve itself runs on a worker thread),
+offset (composed: ~20-30 ms of one executor; the solve itself runs in a worker process),
 reported apart as the warm-up max. CPU is the graph processes' user+system time per wall
 second (in cores); memory is the sum of their resident set sizes at the end of the walk.
 ``--executor`` picks the executor of every graph process (``imu_driver.ros_common.make_executor``).

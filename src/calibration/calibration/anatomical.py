@@ -65,6 +65,10 @@ class CalibrationError(Exception):
         self.redo = tuple(redo)
         super().__init__(f"{reason}" + (f" (redo: {', '.join(self.redo)})" if self.redo else ""))
 
+    def __reduce__(self):
+        # Pickled whole (the node's worker process sends it back): reason and redo, not args.
+        return (CalibrationError, (self.reason, self.redo))
+
 
 @dataclass(frozen=True)
 class CalibrationThresholds:

@@ -11,19 +11,21 @@ time of the middle of the static window. Progress and refusals go to
 ``session_file`` set, a passing calibration is written there and re-published on
 the next start without a new protocol.
 
-The automatic scan and the solve run on one worker thread, on a snapshot of the buffers:
-composed with the bridges and EKFs in one process, a solve of 0.1-0.3 s on the executor
-would hold every other node's callbacks (the graph's start-up latency burst). A 20 ms timer,
-running only while a scan is in flight, hands the result back to the executor (the
-EventsExecutor has no guard conditions); every state change happens there.
+The automatic scan and the solve run in one worker process
+(:func:`calibration.protocol_scan.scan_and_solve`), on a snapshot of the buffers: composed
+with the bridges and EKFs in one process, a solve of 0.1-0.3 s on the executor, or on a
+thread holding the GIL, would stall every other node's callbacks (the graph's start-up
+latency burst). The worker is started at the first scan and stopped once calibrated. A
+20 ms timer, running only while a scan is in flight, hands the result back to the executor
+(the EventsExecutor has no guard conditions); every state change happens there.
 """
 from __future__ import annotations
 
 import json
 import os
 import sys
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 
 from array import array
 
@@ -40,8 +42,9 @@ from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, DiagnosticsPublishe
                                    stamp_to_ns, WarningThrottle)
 
 from . import session_file
-from .anatomical import (CalibrationError, CalibrationThresholds, calibrate, required_phases, scan_protocol)
-from .buffering import check_coverage, common_time_base
+from .anatomical import CalibrationError, CalibrationThresholds, required_phases
+from .buffering import common_time_base
+from .protocol_scan import scan_and_solve, solve
 
 INSTRUCTIONS = {
     "static": "stand upright, feet hip-width apart and parallel, arms by the sides, still for 5 s",
@@ -93,54 +96,6 @@ class _SensorBuffer:
         k = int(np.searchsorted(np.frombuffer(self.stamps, dtype=np.int64), ns))
         if k:
             del self.stamps[:k], self.gyro[:3 * k], self.accel[:3 * k]
-
-
-@dataclass
-class _ScanOutcome:
-    """What one worker scan found (built off the executor, applied on it)."""
-
-    generation: int
-    message: str = ""                     # set when the scan could not run
-    stamps: np.ndarray = None
-    t: np.ndarray = None
-    found: dict = field(default_factory=dict)
-    next_phase: str = None
-    result: object = None                 # a passing calibration
-    error: CalibrationError = None        # a refused one
-
-
-def _scan_snapshot(generation, segments, snapshot, thresholds):
-    """The worker's job: protocol scan and, once every phase is in, the solve.
-
-    ``snapshot`` maps segment -> (stamps_ns (N,), gyro (N, 3), accel (N, 3)), copies taken
-    on the executor (:meth:`_SensorBuffer.snapshot`), so the node's buffers are never read here.
-    """
-    out = _ScanOutcome(generation)
-    data = common_time_base(segments, {s: snapshot[s][0] for s in segments},
-                            {s: snapshot[s][1] for s in segments}, {s: snapshot[s][2] for s in segments})
-    if data is None:
-        missing = [s for s in segments if len(snapshot[s][0]) < 2]
-        out.message = f"waiting for data from {', '.join(missing)}" if missing else ""
-        return out
-    stamps, t, gyro, accel = data
-    out.stamps, out.t = stamps, t
-    try:
-        out.found, out.next_phase = scan_protocol(t, gyro, accel, segments, thresholds)
-    except CalibrationError as exc:
-        out.message = f"cannot scan the data: {exc}"
-        return out
-    if out.next_phase is None:
-        out.result, out.error = _solve(segments, snapshot, stamps, t, gyro, accel, out.found, thresholds)
-    return out
-
-
-def _solve(segments, snapshot, stamps, t, gyro, accel, phases, thresholds):
-    """(result, None) for a passing calibration, (None, CalibrationError) for a refused one."""
-    try:
-        check_coverage(stamps, phases, {s: snapshot[s][0] for s in segments})
-        return calibrate(t, gyro, accel, segments, phases=phases, thresholds=thresholds), None
-    except CalibrationError as exc:
-        return None, exc
 
 
 class CalibrationNode(Node):
@@ -206,9 +161,9 @@ class CalibrationNode(Node):
         self._attempts = 0
         self._ref_ns = None
         self._load_error = None
-        # One worker, one scan in flight at a time; a result from before a reset or a
+        # One worker process, one scan in flight at a time; a result from before a reset or a
         # refusal (older generation) is dropped.
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibration_solve")
+        self._worker = None
         self._scan_job = None
         self._generation = 0
         self._scan_poll = self.create_timer(SCAN_POLL_S, self._poll_scan)
@@ -289,7 +244,10 @@ class CalibrationNode(Node):
             return
         # Array copies (memcpy) are cheap next to the scan; the worker never sees the live buffers.
         snapshot = {seg: b.snapshot() for seg, b in self._buffers.items()}
-        self._scan_job = self._worker.submit(_scan_snapshot, self._generation, self._segments, snapshot,
+        if self._worker is None:
+            # spawn, not fork: forking a process whose DDS and bus threads hold locks is unsafe.
+            self._worker = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+        self._scan_job = self._worker.submit(scan_and_solve, self._generation, self._segments, snapshot,
                                              self._thresholds)
         self._scan_poll.reset()
 
@@ -301,9 +259,10 @@ class CalibrationNode(Node):
         self._scan_job = None
         try:
             out = job.result()
-        except Exception as exc:  # a bug in the core must not stop the node silently
+        except Exception as exc:  # a bug in the core or a dead worker must not stop the node silently
             self.get_logger().error(f"calibration scan failed: {type(exc).__name__}: {exc}")
             self._set_message(f"calibration scan failed ({type(exc).__name__}: {exc}); still capturing")
+            self._stop_worker()   # a broken pool is replaced at the next scan
             return
         if out.generation != self._generation or self._manual or self._state not in ("capturing", "refused"):
             return
@@ -336,7 +295,7 @@ class CalibrationNode(Node):
     def _run_calibration(self, stamps, t, gyro, accel, phases):
         """The operator's ``finish``: solved on the executor, since the service answers with it."""
         snapshot = {seg: (np.frombuffer(b.stamps, dtype=np.int64).copy(), None, None) for seg, b in self._buffers.items()}
-        result, error = _solve(self._segments, snapshot, stamps, t, gyro, accel, phases, self._thresholds)
+        result, error = solve(self._segments, snapshot, stamps, t, gyro, accel, phases, self._thresholds)
         return self._conclude(stamps, result, error)
 
     def _conclude(self, stamps, result, error):
@@ -386,6 +345,7 @@ class CalibrationNode(Node):
         for b in self._buffers.values():
             b.clear()
         self._unsubscribe_imu()
+        self._stop_worker()
 
     def _load_session(self):
         try:
@@ -520,8 +480,14 @@ class CalibrationNode(Node):
     def state(self):
         return self._state
 
+    def _stop_worker(self):
+        if self._worker is not None:
+            self._worker.shutdown(wait=False, cancel_futures=True)
+            self._worker, self._scan_job = None, None
+            self._scan_poll.cancel()
+
     def destroy_node(self):
-        self._worker.shutdown(wait=False, cancel_futures=True)
+        self._stop_worker()
         return super().destroy_node()
 
 

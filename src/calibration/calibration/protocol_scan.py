@@ -1,0 +1,67 @@
+"""The calibration node's protocol scan and solve, as one job on snapshot arrays (no ROS).
+
+The node runs :func:`scan_and_solve` in a worker *process*: composed with the bridges and
+EKFs in one process, a thread would still hold the GIL for most of a solve (scipy and numpy
+calls on whole recordings release it rarely), and every sample queued meanwhile came out of
+the EKFs late once the calibration was accepted (135-170 ms at 7 IMUs @ 200 Hz).
+Arguments and results are plain picklable values.
+
+Units: stamps in ns (int64, sample time), ``t`` in s, gyro rad/s, accel m/s², sensor frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .anatomical import CalibrationError, calibrate, scan_protocol
+from .buffering import check_coverage, common_time_base
+
+
+@dataclass
+class ScanOutcome:
+    """What one worker scan found (built off the executor, applied on it)."""
+
+    generation: int
+    message: str = ""                     # set when the scan could not run
+    stamps: np.ndarray = None
+    t: np.ndarray = None
+    found: dict = field(default_factory=dict)
+    next_phase: str = None
+    result: object = None                 # a passing calibration
+    error: CalibrationError = None        # a refused one
+
+
+def scan_and_solve(generation, segments, snapshot, thresholds):
+    """The worker's job: protocol scan and, once every phase is in, the solve.
+
+    ``generation`` is handed back in the outcome (the node drops an outcome from before a
+    reset). ``snapshot`` maps segment -> (stamps_ns (N,) int64, gyro (N, 3), accel (N, 3)),
+    copies of the node's buffers.
+    """
+    out = ScanOutcome(generation)
+    data = common_time_base(segments, {s: snapshot[s][0] for s in segments},
+                            {s: snapshot[s][1] for s in segments}, {s: snapshot[s][2] for s in segments})
+    if data is None:
+        missing = [s for s in segments if len(snapshot[s][0]) < 2]
+        out.message = f"waiting for data from {', '.join(missing)}" if missing else ""
+        return out
+    stamps, t, gyro, accel = data
+    out.stamps, out.t = stamps, t
+    try:
+        out.found, out.next_phase = scan_protocol(t, gyro, accel, segments, thresholds)
+    except CalibrationError as exc:
+        out.message = f"cannot scan the data: {exc}"
+        return out
+    if out.next_phase is None:
+        out.result, out.error = solve(segments, snapshot, stamps, t, gyro, accel, out.found, thresholds)
+    return out
+
+
+def solve(segments, snapshot, stamps, t, gyro, accel, phases, thresholds):
+    """(result, None) for a passing calibration, (None, CalibrationError) for a refused one."""
+    try:
+        check_coverage(stamps, phases, {s: snapshot[s][0] for s in segments})
+        return calibrate(t, gyro, accel, segments, phases=phases, thresholds=thresholds), None
+    except CalibrationError as exc:
+        return None, exc
