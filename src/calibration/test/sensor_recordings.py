@@ -13,6 +13,13 @@ ROLLS = [np.pi / 2 * EX] * 4 + [np.pi / 2 * EY] * 5 + [np.pi / 2 * EZ] * 4      
 NO_Y_TURN = [np.pi / 2 * EX, np.pi / 2 * EZ, np.pi / 2 * EZ, np.pi / 2 * EZ, np.pi * (EX + EZ) / np.sqrt(2)]
 
 
+def min_jerk(n: int, dt: float):
+    """Minimum-jerk profile of a turn sampled at ``n`` inner points ``dt`` s apart: the share
+    of the turn done ``s`` (n,) and its rate ``ds`` (n,) 1/s."""
+    u = np.arange(1, n + 1) / (n + 1)
+    return u ** 3 * (10 + u * (-15 + 6 * u)), 30 * u ** 2 * (1 - u) ** 2 / ((n + 1) * dt)
+
+
 def board(rng):
     """A board at the datasheet limits: scales ±3 %, cross-axis ±2 % (accelerometer and gyro)."""
     off = ~np.eye(3, dtype=bool)
@@ -43,9 +50,7 @@ def recording(body_turns, A, offset, Gm, bias, rng, tilt_deg=0.7, still_s=3.0, t
             angle = np.linalg.norm(rel)
             if rel @ body_turns[i] < 0:                   # a half turn: keep the intended sense
                 rel = rel * (angle - 2 * np.pi) / angle
-            u = np.arange(1, n_turn + 1) / (n_turn + 1)
-            s = u ** 3 * (10 + u * (-15 + 6 * u))
-            ds = 30 * u ** 2 * (1 - u) ** 2 / ((n_turn + 1) * dt)
+            s, ds = min_jerk(n_turn, dt)
             quats.append((pose * Rotation.from_rotvec(np.outer(s, rel))).as_quat())
             rates.append(np.outer(ds, rel))
     board = Rotation.from_quat(np.vstack(quats))

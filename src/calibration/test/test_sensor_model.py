@@ -7,6 +7,11 @@ from calibration.sensor_model import (FACES, GRAVITY_M_S2, PositionStats, Sensor
                                       face_vector, fit_gyro_correction, fit_min_max, fit_six_position,
                                       positions_from_stream, calibrate_board, MAX_GYRO_FIT_RESIDUAL_DEG, SensorFit)
 from imu_driver.rotations import Rotation
+
+try:
+    from .sensor_recordings import min_jerk
+except ImportError:
+    from sensor_recordings import min_jerk
 from imu_driver.sensor_calibration import load_sensor_calibration
 
 G = GRAVITY_M_S2
@@ -177,9 +182,7 @@ def _hand_recording(A, offset, Gm, bias, rng, tilt_deg=0.7, rate=100.0, still_s=
         rates.append(np.zeros((n_still, 3)))
         if i + 1 < len(poses):
             rel = (pose.inv() * poses[i + 1]).as_rotvec()
-            u = np.arange(1, n_turn + 1) / (n_turn + 1)
-            s = u ** 3 * (10 + u * (-15 + 6 * u))                  # minimum-jerk profile
-            ds = 30 * u ** 2 * (1 - u) ** 2 / ((n_turn + 1) * dt)
+            s, ds = min_jerk(n_turn, dt)
             turn = pose * Rotation.from_rotvec(np.outer(s, rel))
             if knock_deg and i == 2:
                 jump = Rotation.from_rotvec(np.radians(knock_deg) * np.array([0.6, 0.8, 0.0]))
