@@ -44,6 +44,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from imu_driver.rotations import quat_multiply_wxyz, rotation_from_wxyz, rotation_to_wxyz
+
 GRAVITY_M_S2 = 9.80665
 FACES = ("z_up", "z_down", "x_up", "x_down", "y_up", "y_down")
 _AXIS = {"x": 0, "y": 1, "z": 2}
@@ -337,14 +339,6 @@ def pooled_by_face(positions) -> dict:
     return out
 
 
-def _quat_multiply(a, b):
-    """Hamilton product of scipy-order (x, y, z, w) quaternion arrays ``(..., 4)``."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
-
-
 def _integrated_turns(turns, k=None):
     """Rotations (scipy, end relative to start, body frame) of several turns at once.
 
@@ -354,27 +348,16 @@ def _integrated_turns(turns, k=None):
     from scipy.spatial.transform import Rotation
     length = max(len(dt) for dt, _ in turns)
     q = np.zeros((len(turns), length, 4))
-    q[..., 3] = 1.0
+    q[..., 0] = 1.0
     for i, (dt, w) in enumerate(turns):
         if k is not None:
             w = w @ k.T
-        q[i, :len(dt)] = Rotation.from_rotvec(0.5 * (w[1:] + w[:-1]) * dt[:, None]).as_quat()
+        q[i, :len(dt)] = rotation_to_wxyz(Rotation.from_rotvec(0.5 * (w[1:] + w[:-1]) * dt[:, None]))
     while q.shape[1] > 1:
         if q.shape[1] % 2:
-            q = np.concatenate([q, np.tile([0.0, 0.0, 0.0, 1.0], (q.shape[0], 1, 1))], axis=1)
-        q = _quat_multiply(q[:, 0::2], q[:, 1::2])
-    return Rotation.from_quat(q[:, 0])
-
-
-def _integrated_turn(dt, omega):
-    """Rotation (scipy, end relative to start, body frame) from body rates (M, 3) rad/s, midpoint steps."""
-    from scipy.spatial.transform import Rotation
-    steps = Rotation.from_rotvec(0.5 * (omega[1:] + omega[:-1]) * dt[:, None]).as_quat()
-    x, y, z, w = 0.0, 0.0, 0.0, 1.0
-    for bx, by, bz, bw in steps:
-        x, y, z, w = (w * bx + x * bw + y * bz - z * by, w * by - x * bz + y * bw + z * bx,
-                      w * bz + x * by - y * bx + z * bw, w * bw - x * bx - y * by - z * bz)
-    return Rotation.from_quat([x, y, z, w])
+            q = np.concatenate([q, np.tile([1.0, 0.0, 0.0, 0.0], (q.shape[0], 1, 1))], axis=1)
+        q = quat_multiply_wxyz(q[:, 0::2], q[:, 1::2])
+    return rotation_from_wxyz(q[:, 0])
 
 
 def fit_gyro_correction(t, accel_cal, gyro_nominal, windows, prior_sd: float = 0.01,
@@ -419,7 +402,7 @@ def fit_gyro_correction(t, accel_cal, gyro_nominal, windows, prior_sd: float = 0
         k = np.eye(3) + p.reshape(3, 3)
         out = [p / prior_sd]
         for dt, w, ga, gb in turns:
-            out.append((_integrated_turn(dt, w @ k.T).inv().apply(ga) - gb) / direction_sd_rad)
+            out.append((_integrated_turns([(dt, w)], k)[0].inv().apply(ga) - gb) / direction_sd_rad)
         return np.concatenate(out)
 
     r0 = residuals(np.zeros(9))[9:]

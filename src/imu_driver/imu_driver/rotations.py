@@ -25,6 +25,7 @@ __all__ = [
     "rotation_to_xyzw",
     "wxyz_to_xyzw",
     "xyzw_to_wxyz",
+    "quat_multiply_wxyz",
     "heading_of",
     "without_heading",
     "inclination_heading_error_deg",
@@ -42,6 +43,18 @@ def xyzw_to_wxyz(q_xyzw: np.ndarray) -> np.ndarray:
     """Reorder quaternion(s) ``(..., 4)`` from x,y,z,w to w,x,y,z."""
     q = np.asarray(q_xyzw, dtype=float)
     return np.concatenate([q[..., 3:4], q[..., 0:3]], axis=-1)
+
+
+def quat_multiply_wxyz(a_wxyz: np.ndarray, b_wxyz: np.ndarray) -> np.ndarray:
+    """Hamilton products ``a ⊗ b`` of quaternion arrays ``(..., 4)`` in w,x,y,z order, elementwise
+    (broadcasting), not normalised: the rotation ``a * b`` (``b`` applied first).
+
+    For large batches of small products (integrating a turn by pairwise products), where
+    building ``Rotation`` objects per pass costs ~2.5x more."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a_wxyz, dtype=float), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b_wxyz, dtype=float), -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
 
 
 def rotation_from_wxyz(q_wxyz: np.ndarray) -> Rotation:

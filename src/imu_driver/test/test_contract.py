@@ -4,7 +4,7 @@ import pytest
 
 from imu_driver.contract import (JOINT_NAMES, angles_to_joint_rotation, joint_angles_from_orientations,
                                  joint_rotation_to_angles, segment_from_namespace)
-from imu_driver.rotations import (Rotation, inclination_heading_error_deg, rotation_from_wxyz,
+from imu_driver.rotations import (Rotation, inclination_heading_error_deg, quat_multiply_wxyz, rotation_from_wxyz,
                                   rotation_from_xyzw, rotation_to_wxyz, rotation_to_xyzw)
 
 
@@ -56,6 +56,17 @@ def test_quaternion_orders():
     assert wxyz[0] == pytest.approx(xyzw[3])
     np.testing.assert_allclose(wxyz[1:], xyzw[:3])
     assert (rotation_from_wxyz(wxyz) * rotation_from_xyzw(xyzw).inv()).magnitude() < 1e-12
+
+
+def test_batched_hamilton_product_is_scipy_composition():
+    a, b = Rotation.random(50, random_state=1), Rotation.random(50, random_state=2)
+    q = quat_multiply_wxyz(rotation_to_wxyz(a).reshape(5, 10, 4), rotation_to_wxyz(b).reshape(5, 10, 4))
+    assert q.shape == (5, 10, 4)
+    err = (rotation_from_wxyz(q.reshape(-1, 4)) * (a * b).inv()).magnitude()
+    assert err.max() < 1e-12
+    # Not commutative: the order is a then b, as Rotation's a * b.
+    assert ((rotation_from_wxyz(quat_multiply_wxyz(rotation_to_wxyz(b), rotation_to_wxyz(a)))
+             * (a * b).inv()).magnitude() > 1e-3).any()
 
 
 def test_inclination_and_heading_error_split():
