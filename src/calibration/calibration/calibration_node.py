@@ -22,12 +22,11 @@ latency burst). The worker is started at the first scan and stopped once calibra
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import sys
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
-
 from array import array
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 from geometry_msgs.msg import TransformStamped
@@ -43,8 +42,7 @@ from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, DiagnosticsPublishe
 
 from . import session_file
 from .anatomical import CalibrationError, CalibrationThresholds, required_phases
-from .buffering import common_time_base
-from .protocol_scan import scan_and_solve, solve
+from .protocol_scan import scan_and_solve, snapshot_time_base, solve
 
 INSTRUCTIONS = {
     "static": "stand upright, feet hip-width apart and parallel, arms by the sides, still for 5 s",
@@ -218,9 +216,7 @@ class CalibrationNode(Node):
 
         Returns (stamps_ns (N,), t (N,) s, gyro, accel) or None if some segment has no data.
         """
-        snapshot = {seg: b.snapshot() for seg, b in self._buffers.items()}
-        return common_time_base(self._segments, *({seg: snapshot[seg][k] for seg in self._segments}
-                                                  for k in range(3)))
+        return snapshot_time_base(self._segments, {seg: b.snapshot() for seg, b in self._buffers.items()})
 
     # --- the protocol ------------------------------------------------------------------------
     def _tick(self):
@@ -294,8 +290,8 @@ class CalibrationNode(Node):
 
     def _run_calibration(self, stamps, t, gyro, accel, phases):
         """The operator's ``finish``: solved on the executor, since the service answers with it."""
-        snapshot = {seg: (np.frombuffer(b.stamps, dtype=np.int64).copy(), None, None) for seg, b in self._buffers.items()}
-        result, error = solve(self._segments, snapshot, stamps, t, gyro, accel, phases, self._thresholds)
+        sensor_stamps = {seg: np.frombuffer(b.stamps, dtype=np.int64).copy() for seg, b in self._buffers.items()}
+        result, error = solve(self._segments, sensor_stamps, stamps, t, gyro, accel, phases, self._thresholds)
         return self._conclude(stamps, result, error)
 
     def _conclude(self, stamps, result, error):

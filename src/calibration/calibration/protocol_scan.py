@@ -40,8 +40,7 @@ def scan_and_solve(generation, segments, snapshot, thresholds):
     copies of the node's buffers.
     """
     out = ScanOutcome(generation)
-    data = common_time_base(segments, {s: snapshot[s][0] for s in segments},
-                            {s: snapshot[s][1] for s in segments}, {s: snapshot[s][2] for s in segments})
+    data = snapshot_time_base(segments, snapshot)
     if data is None:
         missing = [s for s in segments if len(snapshot[s][0]) < 2]
         out.message = f"waiting for data from {', '.join(missing)}" if missing else ""
@@ -54,14 +53,23 @@ def scan_and_solve(generation, segments, snapshot, thresholds):
         out.message = f"cannot scan the data: {exc}"
         return out
     if out.next_phase is None:
-        out.result, out.error = solve(segments, snapshot, stamps, t, gyro, accel, out.found, thresholds)
+        out.result, out.error = solve(segments, {s: snapshot[s][0] for s in segments}, stamps, t, gyro, accel,
+                                      out.found, thresholds)
     return out
 
 
-def solve(segments, snapshot, stamps, t, gyro, accel, phases, thresholds):
-    """(result, None) for a passing calibration, (None, CalibrationError) for a refused one."""
+def snapshot_time_base(segments, snapshot):
+    """:func:`buffering.common_time_base` of a snapshot (segment -> (stamps, gyro, accel))."""
+    return common_time_base(segments, *({s: snapshot[s][k] for s in segments} for k in range(3)))
+
+
+def solve(segments, sensor_stamps, stamps, t, gyro, accel, phases, thresholds):
+    """(result, None) for a passing calibration, (None, CalibrationError) for a refused one.
+
+    ``sensor_stamps``: segment -> (M,) ns of the samples that sensor delivered (coverage
+    check); the rest is the common time base and the phases found on it."""
     try:
-        check_coverage(stamps, phases, {s: snapshot[s][0] for s in segments})
+        check_coverage(stamps, phases, sensor_stamps)
         return calibrate(t, gyro, accel, segments, phases=phases, thresholds=thresholds), None
     except CalibrationError as exc:
         return None, exc
