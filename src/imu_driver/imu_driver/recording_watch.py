@@ -192,7 +192,7 @@ class RecordingWatch:
                 return RecordingStatus(
                     WARN, state,
                     f"not recorded for {t_s - self._unrecorded_since:.1f} s: recorder {who} stopped its heartbeat "
-                    f"(killed, or stalled for more than its liveliness lease)", (), values)
+                    f"(killed, unable to write, or stalled for more than its liveliness lease)", (), values)
             return RecordingStatus(
                 WARN, state,
                 f"not recorded for {t_s - self._unrecorded_since:.1f} s: recorder {who} gone (a killed recorder "
