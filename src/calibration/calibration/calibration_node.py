@@ -42,7 +42,7 @@ from imu_driver.ros_common import (CALIBRATION_QOS, IMU_QOS, DiagnosticsPublishe
 
 from . import session_file
 from .anatomical import CalibrationError, CalibrationThresholds, required_phases
-from .protocol_scan import scan_and_solve, snapshot_time_base, solve
+from .protocol_scan import scan_and_solve, snapshot_time_base, solve, warm_up
 
 INSTRUCTIONS = {
     "static": "stand upright, feet hip-width apart and parallel, arms by the sides, still for 5 s",
@@ -175,6 +175,8 @@ class CalibrationNode(Node):
             self._load_session()
         if self._state == "capturing":
             self._set_message(f"waiting for '{self._next_phase}': {INSTRUCTIONS[self._next_phase]}")
+            if not self._manual:
+                self._ensure_worker()
         self.create_timer(self._period_s, self._tick)
         self._publish_status()
 
@@ -240,9 +242,7 @@ class CalibrationNode(Node):
             return
         # Array copies (memcpy) are cheap next to the scan; the worker never sees the live buffers.
         snapshot = {seg: b.snapshot() for seg, b in self._buffers.items()}
-        if self._worker is None:
-            # spawn, not fork: forking a process whose DDS and bus threads hold locks is unsafe.
-            self._worker = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+        self._ensure_worker()
         self._scan_job = self._worker.submit(scan_and_solve, self._generation, self._segments, snapshot,
                                              self._thresholds)
         self._scan_poll.reset()
@@ -420,6 +420,8 @@ class CalibrationNode(Node):
         self._state, self._found, self._marks = "capturing", {}, []
         self._next_phase = self._needed[0]
         self._manual = self._mode == "manual"
+        if not self._manual:
+            self._ensure_worker()
         self._set_message(f"reset; waiting for '{self._next_phase}': {INSTRUCTIONS[self._next_phase]}")
         self.get_logger().info("calibration reset by the operator: the published calibration stays latched "
                                "until a new one passes")
@@ -475,6 +477,13 @@ class CalibrationNode(Node):
     @property
     def state(self):
         return self._state
+
+    def _ensure_worker(self):
+        """Start the scan worker (and warm it up) unless it runs."""
+        if self._worker is None:
+            # spawn, not fork: forking a process whose DDS and bus threads hold locks is unsafe.
+            self._worker = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            self._worker.submit(warm_up)
 
     def _stop_worker(self):
         if self._worker is not None:

@@ -10,6 +10,7 @@ Units: stamps in ns (int64, sample time), ``t`` in s, gyro rad/s, accel m/s², s
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,6 +31,14 @@ class ScanOutcome:
     next_phase: str = None
     result: object = None                 # a passing calibration
     error: CalibrationError = None        # a refused one
+
+
+def warm_up() -> int:
+    """The worker's first job, submitted as the node starts capturing: by the time it runs,
+    the worker process has started and imported this module and its numpy/scipy, which
+    would otherwise delay the first scan (and the operator's first "done") by 1-3 s.
+    Returns the worker's pid."""
+    return os.getpid()
 
 
 def scan_and_solve(generation, segments, snapshot, thresholds):

@@ -43,8 +43,12 @@ def _protocol(seed=1):
                          static_s=4.0, move_s=5.0, pause_s=1.5, end_s=2.5)
 
 
-def _publish_protocol(executor, tester, node, p, chunk=40, mutate=None, stop=None, silent=None):
-    """Publish the protocol paced so no reliable KEEP_LAST queue overflows; returns sample count."""
+def _publish_protocol(executor, tester, node, p, chunk=40, mutate=None, stop=None, silent=None, hold=None):
+    """Publish the protocol paced so no reliable KEEP_LAST queue overflows; returns sample count.
+
+    ``hold=(k, predicate)``: once sample ``k`` is out, wait (up to 10 s) for ``predicate``
+    before going on, as a subject waits for the operator (data here flow faster than real time)."""
+    held = False
     pubs = {s: tester.create_publisher(Imu, f"{s}/imu/data_raw", IMU_QOS) for s in SEGS}
     assert _spin_until(executor, lambda: all(p_.get_subscription_count() > 0 for p_ in pubs.values()), 10.0)
     received = lambda: sum(len(b.stamps) for b in node._buffers.values())  # noqa: E731
@@ -68,6 +72,9 @@ def _publish_protocol(executor, tester, node, p, chunk=40, mutate=None, stop=Non
         expected = before + sum(1 for k in range(k0, min(n, k0 + chunk)) for s in SEGS
                                 if not (silent and silent(s, k)))
         _spin_until(executor, lambda: received() >= expected or node.state != "capturing", 5.0)
+        if hold and not held and k0 + chunk > hold[0]:
+            assert _spin_until(executor, hold[1], 10.0), f"not held: {hold[1]}"
+            held = True
         if stop and stop():
             break
 
@@ -95,7 +102,10 @@ def test_protocol_to_latched_calibration_then_reload(ros, tmp_path):
     during_scan = []
     tester.create_timer(0.002, lambda: during_scan.append(node._scan_job is not None and node._scan_job.running()))
     p = _protocol()
-    _publish_protocol(executor, tester, node, p, stop=lambda: node.state == "calibrated")
+    # The static posture is reported done while the next movement is under way (1 s into it).
+    k_hold = int(round((p.phases["abduction_r"][0] + 1.0) * p.rate_hz))
+    _publish_protocol(executor, tester, node, p, stop=lambda: node.state == "calibrated",
+                      hold=(k_hold, lambda: bool(statuses) and statuses[-1]["phases_done"] == ["static"]))
     assert _spin_until(executor, lambda: node.state == "calibrated", 10.0), statuses[-1:]
     assert sum(during_scan) >= 3, f"{sum(during_scan)} of {len(during_scan)} timer callbacks ran during a scan"
 
