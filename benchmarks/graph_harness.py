@@ -158,6 +158,7 @@ class RigProcess:
         from rclpy.parameter import Parameter
 
         from imu_driver.can_bridge_node import CanBridgeNode
+        from imu_driver.ros_common import freeze_startup_heap
         from imu_driver.simulated_rig import session_source
         from validation.demo import calibrate_simulated_boards
         from validation.graph import DEFAULT_BOARD_IDS
@@ -199,6 +200,7 @@ class RigProcess:
         self._spin.start()
         LoggedRig = make_logged_rig_class()
         self.rig = LoggedRig(self.source, self.board_ids, "virtual", channel, seed=seed)
+        freeze_startup_heap()   # the session and the nodes: never scanned by the collector again
 
     def _spin_loop(self):
         while not self._stop.is_set() and self.ctx.ok():
@@ -324,7 +326,8 @@ def controller_main(argv=None) -> int:
     from sensor_msgs.msg import JointState
 
     from imu_driver.contract import TOPIC_DIAGNOSTICS, TOPIC_JOINT_ANGLES
-    from imu_driver.ros_common import CONTROLLER_QOS, DIAGNOSTICS_QOS, JOINT_ANGLES_QOS, default_environment
+    from imu_driver.ros_common import (CONTROLLER_QOS, DIAGNOSTICS_QOS, JOINT_ANGLES_QOS, default_environment,
+                                       freeze_startup_heap)
 
     default_environment()
     rclpy.init()
@@ -360,6 +363,7 @@ def controller_main(argv=None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     last_flush = time.monotonic()
+    freeze_startup_heap()
     try:
         while not stop.is_set():
             rclpy.spin_once(node, timeout_sec=0.05)

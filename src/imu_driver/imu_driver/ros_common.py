@@ -264,6 +264,22 @@ def make_executor(context=None, kind: str | None = None):
     return SingleThreadedExecutor(context=context)
 
 
+def freeze_startup_heap() -> None:
+    """Collect once, then move everything alive into the collector's permanent generation.
+
+    What start-up built (modules, type supports, nodes, a simulated session) lives until
+    the end: frozen, the cyclic collector never scans it again. Unfrozen, a full
+    collection holds the GIL while it walks all of it: up to 86 ms in a composed 7-IMU
+    graph, ~30 ms in the simulated rig's process with its bridges, long enough to split
+    one instant's frames and make the joint-angle node publish it NaN. Every process that
+    streams calls this once, after start-up and before the stream starts.
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 def spin_until_shutdown(executor, context=None) -> None:
     """Spin ``executor`` until the context shuts down (SIGINT, SIGTERM, ``rclpy.shutdown``).
 
@@ -271,14 +287,8 @@ def spin_until_shutdown(executor, context=None) -> None:
     EventsExecutor, ``spin()`` ran no callbacks of a graph whose bridges publish from
     their receive threads, while ``spin_once`` serves them at once.
     """
-    import gc
-
     import rclpy
-    # What start-up built (modules, type supports, nodes, a simulated session) lives until
-    # the end: frozen, the cyclic collector never scans it again. Unfrozen, a full
-    # collection of a composed 7-IMU graph paused every callback for up to 86 ms.
-    gc.collect()
-    gc.freeze()
+    freeze_startup_heap()
     interval = os.environ.get("MARCHA_SWITCH_INTERVAL_S")
     if interval:
         sys.setswitchinterval(float(interval))
@@ -327,7 +337,7 @@ def run_node(node_factory, args=None) -> int:
 
 __all__ = ["IMU_QOS", "CALIBRATION_QOS", "JOINT_ANGLES_QOS", "CONTROLLER_QOS", "DIAGNOSTICS_QOS",
            "ParameterError", "SerializedPublisher", "stamp_to_ns", "ns_to_stamp", "declare", "refuse_read_only_changes",
-           "default_environment", "WarningThrottle", "run_node", "make_executor", "spin_until_shutdown", "Parameter"]
+           "default_environment", "WarningThrottle", "run_node", "make_executor", "spin_until_shutdown", "freeze_startup_heap", "Parameter"]
 
 
 # --- message conversions (quaternion order goes through imu_driver.rotations) -------------
