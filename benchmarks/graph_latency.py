@@ -34,7 +34,9 @@ import math
 import os
 import signal
 import subprocess
+import shutil
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -52,8 +54,8 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
 
-    from imu_driver import contract
-    from imu_driver.ros_common import JOINT_ANGLES_QOS
+    from imu_driver import contract, latency_trace
+    from imu_driver.ros_common import JOINT_ANGLES_QOS, freeze_startup_heap
 
     segs = contract.RIGHT_LEG_SEGMENTS if n_imus == 4 else contract.SEGMENTS
     base = [sys.executable, "-m", "validation.graph", "--segments", ",".join(segs), "--rate", str(rate),
@@ -84,8 +86,10 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
                              all(math.isfinite(v) for v in m.position))), JOINT_ANGLES_QOS)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
-             for c in cmds]
+    trace_dir = tempfile.mkdtemp(prefix="marcha-latency-trace-")
+    env = dict(os.environ, **{latency_trace.ENV: trace_dir})
+    procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env) for c in cmds]
+    freeze_startup_heap()
     clock = HostClockWatch().start()
     t_clock0 = time.time()
     protocol_s = 60.0  # bound on the calibration protocol (static, functional movements, still)
@@ -132,10 +136,35 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
     span = stamps.max() - stamps.min()
     expected = int(round(span / period)) + 1
     cpu = (cpu1 - cpu0) / (t_cpu1 - t_cpu0) if t_cpu0 is not None and t_cpu1 > t_cpu0 else math.nan
-    return {"valid": len(valid), "expected": expected, "dropped": 1.0 - len(set(np.round(stamps / period))) / expected,
-            "p50": float(np.percentile(lat_ms, 50)), "p99": float(np.percentile(lat_ms, 99)),
-            "max": float(lat_ms.max()), "cpu": cpu, "rss": rss,
-            **_steady(stamps, lat_ms)}
+    out = {"valid": len(valid), "expected": expected, "dropped": 1.0 - len(set(np.round(stamps / period))) / expected,
+           "p50": float(np.percentile(lat_ms, 50)), "p99": float(np.percentile(lat_ms, 99)),
+           "max": float(lat_ms.max()), "cpu": cpu, "rss": rss,
+           **_steady(stamps, lat_ms)}
+    out.update(_traced(trace_dir, period, stamps.min(), stamps.max()))
+    shutil.rmtree(trace_dir, ignore_errors=True)
+    return out
+
+
+def _traced(trace_dir, period, first_valid_s, last_valid_s):
+    """The contract's latency, from the graph's own trace points (``imu_driver.latency_trace``):
+    first data frame of an instant entering its ``can_bridge`` → its ``JointState`` leaving
+    ``joint_angle_node``, for every instant published between the first and the last valid
+    one the probe received (NaN ones included), keys prefixed ``bridge_``."""
+    from imu_driver import latency_trace
+    try:
+        stamp_ns, lat_s = latency_trace.bridge_to_joint_angles_s(trace_dir, period)
+    except (OSError, ValueError) as exc:
+        print(f"latency trace unreadable: {exc}", file=sys.stderr)
+        return {}
+    t = stamp_ns * 1e-9
+    sel = (t >= first_valid_s - 0.5 * period) & (t <= last_valid_s + 0.5 * period)
+    if sel.sum() < 10:
+        return {}
+    t, lat_ms = t[sel], lat_s[sel] * 1e3
+    steady = _steady(t, lat_ms)
+    return {"bridge_p50": float(np.percentile(lat_ms, 50)), "bridge_p99": float(np.percentile(lat_ms, 99)),
+            "bridge_max": float(lat_ms.max()), "bridge_n": int(sel.sum()),
+            **{f"bridge_{k}": v for k, v in steady.items()}}
 
 
 def _steady(stamps, lat_ms):
@@ -148,6 +177,26 @@ def _steady(stamps, lat_ms):
     return {"p50_steady": float(np.percentile(lat_ms[steady], 50)),
             "p99_steady": float(np.percentile(lat_ms[steady], 99)), "max_steady": float(lat_ms[steady].max()),
             "max_warm_up": float(lat_ms[~steady].max()) if (~steady).any() else math.nan}
+
+
+def _table(rows) -> str:
+    def f(r, k, w=6):
+        v = r.get(k)
+        return f"{v:{w}.1f}" if v is not None and math.isfinite(v) else f"{'-':>{w}s}"
+
+    head = (f"{'':23s}| {'bridge → out, ms':^27s} | {'sample → controller, ms':^27s} |\n"
+            f"{'IMUs':>4s} {'rate Hz':>7s} {'mode':>9s} | {'p50':>6s} {'p99':>6s} {'max':>6s} {'st.p99':>6s} | "
+            f"{'p50':>6s} {'p99':>6s} {'max':>6s} {'st.p99':>6s} | {'warm-up':>7s} {'dropped':>8s} "
+            f"{'CPU cores':>9s} {'RSS MB':>7s} {'valid':>6s}")
+    lines = [head]
+    for n, rate, mode, r in rows:
+        if "p50" not in r:
+            lines.append(f"{n:4d} {rate:7g} {mode:>9s}   no valid angles arrived ({r['valid']})")
+            continue
+        lines.append(f"{n:4d} {rate:7g} {mode:>9s} | {f(r, 'bridge_p50')} {f(r, 'bridge_p99')} {f(r, 'bridge_max')} "
+                     f"{f(r, 'bridge_p99_steady')} | {f(r, 'p50')} {f(r, 'p99')} {f(r, 'max')} {f(r, 'p99_steady')} | "
+                     f"{f(r, 'max_warm_up', 7)} {100 * r['dropped']:7.2f}% {r['cpu']:9.2f} {r['rss']:7.0f} {r['valid']:6d}")
+    return "\n".join(lines)
 
 
 def main() -> int:
@@ -175,19 +224,13 @@ def main() -> int:
                 rows.append((n, rate, mode, r))
                 print(f"{n} IMUs {rate:g} Hz {mode}: {r}", file=sys.stderr, flush=True)
     print(f"\nexecutor: {os.environ.get('MARCHA_EXECUTOR') or 'events (default)'}")
-    print(f"{'IMUs':>4s} {'rate Hz':>7s} {'mode':>9s} {'p50 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} "
-          f"{'| steady':>8s} {'p50':>6s} {'p99':>6s} {'max':>6s} {'| warm-up max':>13s} "
-          f"{'dropped':>8s} {'CPU cores':>9s} {'RSS MB':>7s} {'valid':>6s}")
-    for n, rate, mode, r in rows:
-        if "p50" not in r:
-            print(f"{n:4d} {rate:7g} {mode:>9s}   no valid angles arrived ({r['valid']})")
-            continue
-        st = (f"{r['p50_steady']:6.1f} {r['p99_steady']:6.1f} {r['max_steady']:6.1f} {r['max_warm_up']:13.1f}"
-              if "p99_steady" in r else f"{'-':>6s} {'-':>6s} {'-':>6s} {'-':>13s}")
-        print(f"{n:4d} {rate:7g} {mode:>9s} {r['p50']:7.1f} {r['p99']:7.1f} {r['max']:7.1f} {'':8s} {st} "
-              f"{100 * r['dropped']:7.2f}% {r['cpu']:9.2f} {r['rss']:7.0f} {r['valid']:6d}")
-    print(f"steady: from {WARM_UP_S:g} s after the first valid instant; warm-up: before it (the instants "
-          "that queued while the calibration was accepted and every EKF resolved its heading offset).")
+    print(_table(rows))
+    print(f"bridge → out: first CAN frame of an instant entering its can_bridge → its JointState leaving "
+          f"joint_angle_node (trace points in the graph's processes, imu_driver.latency_trace); "
+          f"sample → controller: the boards' nominal sample instant (header.stamp) → arrival in a "
+          f"subscriber in another process (this one). steady: from {WARM_UP_S:g} s after the first valid "
+          "instant; warm-up: the largest sample → controller latency before it (the instants that queued "
+          "while the calibration was accepted and every EKF resolved its heading offset).")
     for note in CLOCK_NOTES:
         print(note)
     return 0

@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 from geometry_msgs.msg import TransformStamped
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Imu
@@ -92,7 +93,12 @@ class EkfNode(Node):
         self._warn = WarningThrottle(self.get_logger())  # per status kind, 5 s
         self._local_listeners = []   # add_local_listener
 
-        self.pub = SerializedPublisher(self.create_publisher(Imu, contract.TOPIC_IMU, IMU_QOS))
+        # DDS readers of imu/data, for composition (add_local_listener): kept by the matched
+        # event and re-read at each diagnostics period rather than asked per sample (~10 µs).
+        self._dds_readers = 0
+        self.pub = SerializedPublisher(self.create_publisher(
+            Imu, contract.TOPIC_IMU, IMU_QOS, event_callbacks=PublisherEventCallbacks(matched=self._on_matched)))
+        self._dds_readers = self.pub.get_subscription_count()
         self._frame_id = self.segment.encode()   # imu/data's header.frame_id: the segment frame
         self.create_subscription(Imu, contract.TOPIC_IMU_RAW, self._on_imu, IMU_QOS, raw=True)
         self.create_subscription(TransformStamped, contract.TOPIC_CALIBRATION, self._on_calibration,
@@ -207,11 +213,14 @@ class EkfNode(Node):
             fields = (sec, nanosec, self._frame_id, values)
             for deliver in listeners:
                 deliver(fields)
-            if self.pub.get_subscription_count():
+            if self._dds_readers:
                 self.pub.publish(encode_imu(sec, nanosec, self._frame_id, values))
         else:
             self.pub.publish(encode_imu(sec, nanosec, self._frame_id, values))
         self.published += 1
+
+    def _on_matched(self, status) -> None:
+        self._dds_readers = status.current_count
 
     def add_local_listener(self, deliver) -> None:
         """Composition in one process (``validation.graph``): ``deliver(fields)`` gets every
@@ -241,6 +250,7 @@ class EkfNode(Node):
 
     # -- diagnostics --------------------------------------------------------------------
     def _diagnose(self):
+        self._dds_readers = self.pub.get_subscription_count()   # in case a matched event was missed
         counts = self.ekf.counts
         rate = 0.0
         if self._window_first is not None and self._last_stamp_s is not None and self._last_stamp_s > self._window_first:

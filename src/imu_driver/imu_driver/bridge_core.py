@@ -375,12 +375,15 @@ def release_shared_clock(bus_key, clock) -> None:
 
 class Sample:
     """One assembled sample: counter index, stamp (s, host clock: SYNC time minus the DLPF
-    delay when compensated), raw counts, SI values."""
+    delay when compensated), raw counts, SI values, and ``first_rx_s``: the receive time
+    (s, host clock) of its first data frame, where the latency benchmark starts counting."""
 
     __slots__ = ("index", "stamp_s", "accel_counts", "gyro_counts", "accel", "gyro",
-                 "accel_var", "gyro_var", "saturated")
+                 "accel_var", "gyro_var", "saturated", "first_rx_s")
 
-    def __init__(self, index, stamp_s, accel_counts, gyro_counts, accel, gyro, accel_var, gyro_var, saturated):
+    def __init__(self, index, stamp_s, accel_counts, gyro_counts, accel, gyro, accel_var, gyro_var, saturated,
+                 first_rx_s=math.nan):
+        self.first_rx_s = first_rx_s
         self.index = index
         self.stamp_s = stamp_s
         self.accel_counts = accel_counts
@@ -584,7 +587,7 @@ class BoardStream:
             return None
         if self._sync_index is None:
             self._own_clock.observe(index, rx_time_s)   # free-running (no SYNC): the board's own clock
-        self._pending_accel[index] = (frame[3], frame[4], frame[5])
+        self._pending_accel[index] = ((frame[3], frame[4], frame[5]), rx_time_s)
         if len(self._pending_accel) > 4:
             for old in sorted(self._pending_accel)[:-4]:
                 del self._pending_accel[old]
@@ -597,10 +600,11 @@ class BoardStream:
         if self._seen(index):
             c["duplicates" if index in self._recent else "out_of_order"] += 1
             return None
-        accel = self._pending_accel.pop(index, None)
-        if accel is None:
+        pending = self._pending_accel.pop(index, None)
+        if pending is None:
             c["orphan_gyro"] += 1
             return None
+        accel, accel_rx_s = pending
         for old in [k for k in self._pending_accel if k < index]:
             del self._pending_accel[old]
             c["orphan_accel"] += 1
@@ -615,9 +619,9 @@ class BoardStream:
         if len(self._recent) > _RECENT:
             self._recent = {k for k in self._recent if k > index - _RECENT // 2}
         c["samples"] += 1
-        return self._convert(index, accel, gyro)
+        return self._convert(index, accel, gyro, accel_rx_s)
 
-    def _convert(self, index, accel_counts, gyro_counts):
+    def _convert(self, index, accel_counts, gyro_counts, first_rx_s=math.nan):
         sa, sg, var_a, var_g, sat_var_a, sat_var_g = self._scale
         accel = np.array(accel_counts, dtype=float) * sa
         gyro = np.array(gyro_counts, dtype=float) * sg
@@ -637,4 +641,4 @@ class BoardStream:
         if sat:
             self.counters["saturated_samples"] += 1
         return Sample(index, self.clock.stamp(index) - self.filter_delay_s, accel_counts, gyro_counts, accel, gyro,
-                      accel_var, gyro_var, sat)
+                      accel_var, gyro_var, sat, first_rx_s)

@@ -28,7 +28,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu
 from std_msgs.msg import String
 
-from imu_driver import canbus, contract
+from imu_driver import canbus, contract, latency_trace
 from imu_driver.bridge_core import COUNTER_NAMES, BoardStream, release_shared_clock, shared_clock
 from imu_driver.firmware import marcha_codec as codec
 from imu_driver.recording_watch import DEFAULT_RECORDER_NODES, OFF, WARN, RecordingWatch, node_fqn
@@ -190,6 +190,7 @@ class CanBridgeNode(Node):
                 String, contract.TOPIC_RECORDING, self._on_heartbeat, RECORDING_HEARTBEAT_QOS,
                 event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_heartbeat_liveliness))
         self._frame_id_bytes = self.frame_id.encode()
+        self._latency_trace = latency_trace.from_environment("bridge_in", self.get_fully_qualified_name())
         self.diagnostics = DiagnosticsPublisher(self, hardware_id=f"marcha board {self.board_id}",
                                                 period_s=self.diagnostics_period_s)
         self.diagnostics.add_task(f"{self.segment} imu", self._diagnose)
@@ -280,6 +281,8 @@ class CanBridgeNode(Node):
                   float(va[0]), 0.0, 0.0, 0.0, float(va[1]), 0.0, 0.0, 0.0, float(va[2]))
         try:
             self.raw_pub.publish(encode_imu(ns // 1_000_000_000, ns % 1_000_000_000, self._frame_id_bytes, values))
+            if self._latency_trace is not None:
+                self._latency_trace.point(ns, sample.first_rx_s)
         except Exception as exc:  # noqa: BLE001 - context shutting down while the thread runs
             if not self._stop.is_set() and self.context.ok():
                 self._warn.warning("publish", f"publish failed: {exc}")
@@ -457,6 +460,8 @@ class CanBridgeNode(Node):
         if self._sync_clock is not None:
             release_shared_clock(self._clock_key, self._sync_clock)
             self._sync_clock = None
+        if self._latency_trace is not None:
+            self._latency_trace.close()
         return super().destroy_node()
 
 

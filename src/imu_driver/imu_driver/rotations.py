@@ -25,6 +25,7 @@ __all__ = [
     "rotation_to_xyzw",
     "wxyz_to_xyzw",
     "xyzw_to_wxyz",
+    "xyzw_values_to_wxyz",
     "quat_multiply_wxyz",
     "heading_of",
     "without_heading",
@@ -43,6 +44,13 @@ def xyzw_to_wxyz(q_xyzw: np.ndarray) -> np.ndarray:
     """Reorder quaternion(s) ``(..., 4)`` from x,y,z,w to w,x,y,z."""
     q = np.asarray(q_xyzw, dtype=float)
     return np.concatenate([q[..., 3:4], q[..., 0:3]], axis=-1)
+
+
+def xyzw_values_to_wxyz(q_xyzw) -> tuple:
+    """One quaternion, a sequence of 4 floats x,y,z,w (a ROS message's order), as a tuple
+    w,x,y,z. For per-message paths: no array is built (an array reorder costs ~5 µs)."""
+    x, y, z, w = q_xyzw
+    return (w, x, y, z)
 
 
 def quat_multiply_wxyz(a_wxyz: np.ndarray, b_wxyz: np.ndarray) -> np.ndarray:

@@ -373,3 +373,11 @@ def test_any_frame_sequence_is_absorbed(frames):
             last = smp.index
     c = s.counters
     assert c["frames"] == len(frames) + 1
+
+
+def test_first_rx_is_the_accel_frames_receive_time():
+    # The latency benchmark counts from the sample's first data frame entering the bridge.
+    s = BoardStream(B)
+    cfg(s)
+    (smp,) = sample(s, 3, t=7.0)
+    assert smp.first_rx_s == pytest.approx(7.0 + 1e-4)

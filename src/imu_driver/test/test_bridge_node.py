@@ -109,6 +109,35 @@ def test_four_boards_rate_units_stamps(ros):
     assert values["firmware_version"] == "1.0" and values["accel_range_g"] == "8"
 
 
+def test_latency_trace_holds_each_samples_first_frame_time(ros, tmp_path, monkeypatch):
+    # benchmarks/graph_latency.py counts from these trace points (imu_driver.latency_trace).
+    from imu_driver import latency_trace
+    monkeypatch.setenv(latency_trace.ENV, str(tmp_path))
+    ctx, executor, add = ros
+    rig, got, _ = _rig_and_bridges(ctx, add, f"t-{uuid.uuid4().hex[:8]}", duration_s=1.0)
+    _spin_for(executor, 0.3)
+    rig.start()
+    try:
+        _spin_for(executor, 3.0, until=lambda: rig.finished.is_set() and all(len(got[s]) >= 100 for s in SEGS))
+    finally:
+        rig.stop()
+    for node in list(executor.get_nodes()):
+        if isinstance(node, CanBridgeNode):
+            executor.remove_node(node)
+            node.destroy_node()                 # writes the trace
+    traces = latency_trace.load(str(tmp_path))["bridge_in"]
+    assert sorted(name.split("-")[1] for _, _, name in traces) == sorted(f"{s}.can_bridge" for s in SEGS)
+    for stamps, first_rx, name in traces:
+        seg = name.split("-")[1].split(".")[0]
+        published = [stamp_to_ns(m.header.stamp) for m in got[seg]]
+        assert set(published) <= set(stamps.tolist()), name
+        # Stamps are the fitted SYNC clock (no DLPF compensation here), receive times the
+        # frames' own: within a few ms of each other, and in sample order.
+        lag = first_rx - stamps * 1e-9
+        assert np.all(np.abs(lag) < 0.005), name
+        assert np.all(np.diff(first_rx[np.argsort(stamps)]) > 0.0), name
+
+
 def test_faults_are_counted_and_bus_loss_recovers(ros):
     ctx, executor, add = ros
     rig, got, diags = _rig_and_bridges(ctx, add, f"t-{uuid.uuid4().hex[:8]}", duration_s=5.0)

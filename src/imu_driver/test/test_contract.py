@@ -5,7 +5,7 @@ import pytest
 from imu_driver.contract import (JOINT_NAMES, angles_to_joint_rotation, joint_angles_from_orientations,
                                  joint_rotation_to_angles, segment_from_namespace)
 from imu_driver.rotations import (Rotation, inclination_heading_error_deg, quat_multiply_wxyz, rotation_from_wxyz,
-                                  rotation_from_xyzw, rotation_to_wxyz, rotation_to_xyzw)
+                                  rotation_from_xyzw, rotation_to_wxyz, rotation_to_xyzw, xyzw_values_to_wxyz)
 
 
 def test_names():
@@ -56,6 +56,10 @@ def test_quaternion_orders():
     assert wxyz[0] == pytest.approx(xyzw[3])
     np.testing.assert_allclose(wxyz[1:], xyzw[:3])
     assert (rotation_from_wxyz(wxyz) * rotation_from_xyzw(xyzw).inv()).magnitude() < 1e-12
+    # The per-message reorder of one message quaternion agrees with the array one.
+    values = xyzw_values_to_wxyz(tuple(xyzw.tolist()))
+    assert isinstance(values, tuple)
+    np.testing.assert_array_equal(values, xyzw[[3, 0, 1, 2]])
 
 
 def test_batched_hamilton_product_is_scipy_composition():

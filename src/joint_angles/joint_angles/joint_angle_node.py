@@ -31,12 +31,13 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Imu, JointState
 
+from imu_driver import latency_trace
 from imu_driver.contract import RIGHT_LEG_SEGMENTS, TOPIC_IMU, TOPIC_JOINT_ANGLES
 from imu_driver.imu_cdr import (ORIENTATION, ORIENTATION_COVARIANCE, decode_imu, encode_joint_state,
                                 encode_string_sequence, imu_fields)
 from imu_driver.ros_common import (IMU_QOS, JOINT_ANGLES_QOS, DiagnosticsPublisher, ParameterError,
                                    SerializedPublisher, WarningThrottle, declare, refuse_read_only_changes, run_node)
-from imu_driver.rotations import xyzw_to_wxyz
+from imu_driver.rotations import xyzw_values_to_wxyz
 
 from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
 from joint_angles.pairing import PendingInstant, instant_for, suppress_uncertain
@@ -137,6 +138,7 @@ class JointAngleNode(Node):
 
         self._pub = SerializedPublisher(self.create_publisher(JointState, TOPIC_JOINT_ANGLES, JOINT_ANGLES_QOS))
         self._names_cdr = encode_string_sequence(self._names)
+        self._latency_trace = latency_trace.from_environment("joint_angles_out", self.get_fully_qualified_name())
         # Only the incompatible-QoS event per subscription (a useful warning), not rclpy's
         # default set: every event handler is one more waitable the executor rebuilds its
         # wait set with on each wake-up, i.e. per message.
@@ -231,7 +233,7 @@ class JointAngleNode(Node):
             if st.newest_ns > 0:
                 st.period_ns = t_ns - st.newest_ns
             st.newest_ns = t_ns
-        q = xyzw_to_wxyz(v[ORIENTATION])
+        q = xyzw_values_to_wxyz(v[ORIENTATION])
         instant = self._instant_for(t_ns, seg, now)
         instant.samples[seg] = q
         instant.headers[seg] = (t_ns, sec, nanosec, frame_id)
@@ -343,6 +345,8 @@ class JointAngleNode(Node):
         # The input's header; serialized here and sent with the GIL released
         # (ros_common.SerializedPublisher): the same JointState on the wire.
         self._pub.publish(encode_joint_state(sec, nanosec, frame_id, self._names_cdr, positions, (), efforts))
+        if self._latency_trace is not None:
+            self._latency_trace.point(stamp_ns, time.time())
         self._published += 1
         if changed:
             self._diag_dirty = True
@@ -405,6 +409,11 @@ class JointAngleNode(Node):
                     f"sync_tolerance_s {self._tol_ns * 1e-6:.2f} ms is not below half the "
                     f"{min(periods) * 1e-6:.2f} ms sample period: instants merge; lower it", values)
         return worst, "all segments streaming", values
+
+    def destroy_node(self):
+        if self._latency_trace is not None:
+            self._latency_trace.close()
+        return super().destroy_node()
 
 
 def main(args=None):

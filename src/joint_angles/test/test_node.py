@@ -277,3 +277,30 @@ def test_live_output_equals_offline_reprocessing_sample_for_sample(harness):
     from imu_driver.contract import joint_angles_from_orientations
     raw = joint_angles_from_orientations(ori)["hip_rotation_r"]
     assert np.max(np.abs(live[:, 2] - raw)) > 1e-4
+
+
+def test_latency_trace_records_each_published_instant_when_asked(harness, tmp_path, monkeypatch):
+    # benchmarks/graph_latency.py reads these trace points (imu_driver.latency_trace).
+    from imu_driver import latency_trace
+    monkeypatch.setenv(latency_trace.ENV, str(tmp_path))
+    node = make_node(harness, deadline_s=0.5)
+    harness.imu_publishers(RIGHT_LEG_SEGMENTS)
+    harness.record()
+    harness.start()
+    harness.wait_matched()
+    n = 10
+    sent_wall = []
+    for k in range(n):
+        ori, _ = posture(k)
+        sent_wall.append(time.time())
+        for seg in RIGHT_LEG_SEGMENTS:
+            harness.publish(seg, T0_NS + k * PERIOD_NS, ori[seg], frame_id="world")
+        time.sleep(0.005)
+    assert harness.wait_for(lambda: len(harness.joint_states) >= n, timeout=10.0)
+    received_wall = time.time()
+    harness.executor.remove_node(node)
+    node.destroy_node()                         # writes the trace
+    (stamps, wall, name), = latency_trace.load(str(tmp_path))["joint_angles_out"]
+    assert name.startswith("joint_angles_out-joint_angle_node-")
+    assert stamps.tolist() == [T0_NS + k * PERIOD_NS for k in range(n)]
+    assert np.all(wall >= np.array(sent_wall)) and np.all(wall <= received_wall)
