@@ -359,6 +359,15 @@ def analyse(run: Run, ctl: gh.ControllerLog):
                     first = (r["t"] - t0, r["d"].split(":")[0])
                 if first_ja is None and r["d"].startswith("joint_angle_node"):
                     first_ja = r["t"] - t0
+        # A sensor that stops: the joint-angle node's report, counted from the nominal
+        # instant of the first sample that never came (issue #6: within two periods).
+        ja_due = None
+        if first_ja is not None and ("silent" in ev["name"] or "not answering" in ev["name"]):
+            cols = [seg_idx[s] for s in (segs or rig.segments)]
+            k0 = max(int(math.floor(float(rig.index_float(np.array([t0]))[0]))), 0)
+            miss = np.flatnonzero(~rig.delivered[k0:, cols].all(axis=1))
+            if miss.size:
+                ja_due = (t0 + first_ja - float(rig.deadline(np.array([k0 + miss[0]]))[0])) / period
         # Bag: from the injection to the recovery, in sample indices (the recorder's own
         # fault: until well after its restart, so the whole gap is counted).
         bag_hi = t_hi + (RECORDER_GAP_WINDOW_S if ev["name"].startswith("recorder") else 0.0)
@@ -372,7 +381,7 @@ def analyse(run: Run, ctl: gh.ControllerLog):
             "name": ev["name"], "msgs": int(w.sum()),
             "nan_share": float((~finite[w][:, aff]).any(axis=1).mean()) if w.any() and aff.any() else math.nan,
             "stale": int(stale[w].sum()), "far": int(far[w].sum()), "gap": float(gaps.max()),
-            "diag": first, "diag_ja": first_ja,
+            "diag": first, "diag_ja": first_ja, "diag_ja_due_periods": ja_due,
             "recovery": t_rec - t1 if math.isfinite(t_rec) else math.nan, "recovery_bound": t_next - t1,
             "raw_lost": raw_lost, "raw_delivered": int(dl.sum()), "ja_lost": ja_lost, "ja_complete": int(complete.sum()),
             "stamp_err_ms": float(stamp_err[w].max() * 1e3) if w.any() else math.nan,
@@ -430,15 +439,17 @@ def format_table(base, rows, total, run, codes, bag_notes, wall_s):
                f"stale valid {base['stale']}, >10° off {base['far']}.")
     out.append("")
     out.append("| fault | msgs | affected NaN | stale valid (must be 0) | >10° off | longest gap s | stamp error max ms | "
-               "first /diagnostics s (node) | joint_angle_node diag s | recovery s | bag lost raw / joint_angles |")
-    out.append("|---|---|---|---|---|---|---|---|---|---|---|")
+               "first /diagnostics s (node) | joint_angle_node diag s | same, periods after the first missing "
+               "sample's instant | recovery s | bag lost raw / joint_angles |")
+    out.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         d = f"{r['diag'][0]:.3f} ({r['diag'][1]})" if r["diag"] else "none"
         dj = f"{r['diag_ja']:.3f}" if r["diag_ja"] is not None else "none"
+        dd = f"{r['diag_ja_due_periods']:.2f}" if r.get("diag_ja_due_periods") is not None else "-"
         rec = f"{r['recovery']:.2f}" if math.isfinite(r["recovery"]) else f"> {r['recovery_bound']:.0f}"
         nan = f"{100 * r['nan_share']:.1f} %" if math.isfinite(r["nan_share"]) else "-"
         out.append(f"| {r['name']} | {r['msgs']} | {nan} | {r['stale']} | {r['far']} | {r['gap']:.2f} | "
-                   f"{r['stamp_err_ms']:.2f} | {d} | {dj} | "
+                   f"{r['stamp_err_ms']:.2f} | {d} | {dj} | {dd} | "
                    f"{rec} | {r['raw_lost']} of {r['raw_delivered']} / {r['ja_lost']} of {r['ja_complete']} |")
     out.append("")
     out.append(f"Whole run: {total['msgs']} messages at the controller, stale valid {total['stale']} "

@@ -15,7 +15,8 @@ Pairing (depends only on stamps, so a replay pairs as the live run did):
   delivered its sample or delivered a newer one (RELIABLE delivery is in order per
   publisher, so the older one will not come), or the segment is known absent;
 * otherwise it is published ``deadline_s`` (to 1.5 x ``deadline_s``: two-phase timer
-  check) after its first sample arrived, with the joints of the missing segments NaN;
+  check) after its first sample arrived, with the joints of the missing segments NaN
+  (``deadline_s`` 0, the default: 1.2 sample periods, measured from the stamps);
   a segment that missed a deadline is *absent* and no longer waited for until it
   sends again;
 * a sample for an instant already published is dropped and counted (lagging).
@@ -42,6 +43,12 @@ from imu_driver.rotations import xyzw_values_to_wxyz
 from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
 from joint_angles.pairing import PendingInstant, instant_for, suppress_uncertain
 
+# deadline_s 0 (the default): this many sample periods of the fastest segment, measured
+# from the stamps at each diagnostics period; before that, the initial value; never less
+# than the floor (below it the executor's own jitter would make NaN instants).
+_AUTO_DEADLINE_PERIODS = 1.2
+_AUTO_DEADLINE_INITIAL_S = 0.012
+_AUTO_DEADLINE_MIN_S = 0.003
 _LAG_MEMORY_S = 1.0  # a segment that dropped a late sample this recently is "lagging"
 # A stamp this far from the segments streaming right now is a clock fault, not a sample
 # time: accepting it would make every later sample of the others look late (or stale).
@@ -92,11 +99,13 @@ class JointAngleNode(Node):
         tol = declare(self, "sync_tolerance_s", 0.002,
                       "Largest stamp difference (s) between any two segments' samples of one instant; "
                       "keep it below half the sample period.", read_only=True, min_value=0.0, max_value=0.1)
-        self._deadline_s = declare(self, "deadline_s", 0.012,
-                                   "Wall time (s) an instant waits for a silent segment before it is "
-                                   "published with that segment's joints NaN (after deadline_s to "
-                                   "1.5 x deadline_s); about 1.2 sample periods.",
-                                   min_value=0.001, max_value=1.0)
+        self._deadline_param = declare(
+            self, "deadline_s", 0.0,
+            "Wall time (s) an instant waits for a silent segment before it is published with that "
+            "segment's joints NaN (after deadline_s to 1.5 x deadline_s). 0 (default): 1.2 sample "
+            "periods, measured from the stamps (12 ms until measured, at least 3 ms).",
+            min_value=0.0, max_value=1.0)
+        self._deadline_s = self._deadline_param or _AUTO_DEADLINE_INITIAL_S
         sigma_deg = declare(self, "orientation_sigma_deg", 1.0,
                             "1-sigma inclination error (deg) of an input orientation whose "
                             "orientation_covariance is unknown (-1), for the published uncertainty.",
@@ -156,9 +165,11 @@ class JointAngleNode(Node):
         # a sample's whole processing, so the timer is cancelled when nothing is pending.
         self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
         self._timer_armed = True
+        deadline = (f"{self._deadline_s * 1e3:.1f} ms" if self._deadline_param else
+                    f"{_AUTO_DEADLINE_PERIODS:g} sample periods ({self._deadline_s * 1e3:.1f} ms until measured)")
         self.get_logger().info(
             f"joint angles {', '.join(self._names)} from {', '.join(self._segments)}; "
-            f"sync tolerance {tol * 1e3:.1f} ms, deadline {self._deadline_s * 1e3:.1f} ms, "
+            f"sync tolerance {tol * 1e3:.1f} ms, deadline {deadline}, "
             f"heading correction {'on' if heading_on else 'off'}, NaN above {math.degrees(self._max_sigma):.1f} deg")
 
     def _on_incompatible_qos(self, event) -> None:
@@ -170,14 +181,30 @@ class JointAngleNode(Node):
         from rcl_interfaces.msg import SetParametersResult
         for p in params:
             if p.name == "deadline_s":
-                self._deadline_s = float(p.value)
-                self._timer.cancel()
-                self.destroy_timer(self._timer)
-                self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
-                self._timer_armed = True
+                self._deadline_param = float(p.value)
+                self._set_deadline(self._deadline_param or self._auto_deadline_s())
             elif p.name == "max_uncertainty_deg":
                 self._max_sigma = math.radians(float(p.value))
         return SetParametersResult(successful=True)
+
+    def _auto_deadline_s(self) -> float:
+        """``_AUTO_DEADLINE_PERIODS`` periods of the fastest segment (stamps), floored; the
+        current deadline while no period is known. The minimum over segments: one
+        segment's gap does not stretch it."""
+        periods = [st.period_ns for st in self._state.values() if st.period_ns > 0]
+        if not periods:
+            return self._deadline_s
+        return max(_AUTO_DEADLINE_MIN_S, _AUTO_DEADLINE_PERIODS * min(periods) * 1e-9)
+
+    def _set_deadline(self, deadline_s: float) -> None:
+        """Use ``deadline_s``; the check timer (four per deadline) follows a change over 1 %."""
+        if abs(deadline_s - self._deadline_s) <= 0.01 * self._deadline_s:
+            return
+        self._deadline_s = deadline_s
+        self._timer.cancel()
+        self.destroy_timer(self._timer)
+        self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
+        self._timer_armed = True
 
     # --- input ---------------------------------------------------------------------------
     def _on_imu(self, data: bytes, seg: str) -> None:
@@ -386,7 +413,10 @@ class JointAngleNode(Node):
 
     def _inputs_diag(self):
         now = time.monotonic()
-        values = {"instants_published": self._published, "instants_incomplete": self._incomplete}
+        if not self._deadline_param:
+            self._set_deadline(self._auto_deadline_s())
+        values = {"instants_published": self._published, "instants_incomplete": self._incomplete,
+                  "deadline_ms": round(self._deadline_s * 1e3, 2)}
         worst = DiagnosticsPublisher.OK
         silent = []
         for s, st in self._state.items():

@@ -119,6 +119,23 @@ def test_a_tolerance_not_below_half_the_sample_period_is_an_error(harness):
         for _, arr in harness.diagnostics for st in arr.status), timeout=3.0)
 
 
+def test_the_default_deadline_is_1_2_sample_periods_of_the_stream(harness):
+    # 200 Hz stamps: the deadline becomes 6 ms at the next diagnostics period (12 ms before),
+    # so a silent sensor shows within two periods at any rate.
+    start_right_leg(harness, diagnostics_period_s=0.2)
+    period_ns = 5_000_000
+
+    def inputs_values():
+        got = [st for _, arr in harness.diagnostics for st in arr.status if st.name.endswith(": inputs")]
+        return {kv.key: kv.value for kv in got[-1].values} if got else {}
+    for k in range(120):
+        ori, _ = posture(k)
+        for seg in RIGHT_LEG_SEGMENTS:
+            harness.publish(seg, T0_NS + k * period_ns, ori[seg])
+        time.sleep(0.005)
+    assert harness.wait_for(lambda: inputs_values().get("deadline_ms") == "6.0", timeout=3.0), inputs_values()
+
+
 def test_bad_parameters_refuse_to_start(harness):
     with pytest.raises(ParameterError, match="segments"):
         JointAngleNode(context=harness.context, parameter_overrides=[Parameter("segments", value=["pelvis", "hand"])])
