@@ -158,7 +158,7 @@ class RigProcess:
         from rclpy.parameter import Parameter
 
         from imu_driver.can_bridge_node import CanBridgeNode
-        from imu_driver.ros_common import freeze_startup_heap
+        from imu_driver.ros_common import prepare_for_streaming
         from imu_driver.simulated_rig import session_source
         from validation.demo import calibrate_simulated_boards
         from validation.graph import DEFAULT_BOARD_IDS
@@ -200,7 +200,7 @@ class RigProcess:
         self._spin.start()
         LoggedRig = make_logged_rig_class()
         self.rig = LoggedRig(self.source, self.board_ids, "virtual", channel, seed=seed)
-        freeze_startup_heap()   # the session and the nodes: never scanned by the collector again
+        prepare_for_streaming()   # the session and the nodes: never scanned by the collector again
 
     def _spin_loop(self):
         while not self._stop.is_set() and self.ctx.ok():
@@ -327,7 +327,7 @@ def controller_main(argv=None) -> int:
 
     from imu_driver.contract import TOPIC_DIAGNOSTICS, TOPIC_JOINT_ANGLES
     from imu_driver.ros_common import (CONTROLLER_QOS, DIAGNOSTICS_QOS, JOINT_ANGLES_QOS, default_environment,
-                                       freeze_startup_heap)
+                                       prepare_for_streaming)
 
     default_environment()
     rclpy.init()
@@ -363,7 +363,7 @@ def controller_main(argv=None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     last_flush = time.monotonic()
-    freeze_startup_heap()
+    prepare_for_streaming()
     try:
         while not stop.is_set():
             rclpy.spin_once(node, timeout_sec=0.05)

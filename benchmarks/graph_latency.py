@@ -55,7 +55,7 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
     from sensor_msgs.msg import JointState
 
     from imu_driver import contract, latency_trace
-    from imu_driver.ros_common import JOINT_ANGLES_QOS, freeze_startup_heap
+    from imu_driver.ros_common import JOINT_ANGLES_QOS, prepare_for_streaming
 
     segs = contract.RIGHT_LEG_SEGMENTS if n_imus == 4 else contract.SEGMENTS
     base = [sys.executable, "-m", "validation.graph", "--segments", ",".join(segs), "--rate", str(rate),
@@ -89,7 +89,7 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
     trace_dir = tempfile.mkdtemp(prefix="marcha-latency-trace-")
     env = dict(os.environ, **{latency_trace.ENV: trace_dir})
     procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env) for c in cmds]
-    freeze_startup_heap()
+    prepare_for_streaming()
     clock = HostClockWatch().start()
     t_clock0 = time.time()
     protocol_s = 60.0  # bound on the calibration protocol (static, functional movements, still)

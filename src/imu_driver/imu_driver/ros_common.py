@@ -264,18 +264,24 @@ def make_executor(context=None, kind: str | None = None):
     return SingleThreadedExecutor(context=context)
 
 
-def freeze_startup_heap() -> None:
-    """Collect once, then move everything alive into the collector's permanent generation.
+def prepare_for_streaming() -> None:
+    """Once, after start-up and before the stream starts, in every process that streams.
 
-    What start-up built (modules, type supports, nodes, a simulated session) lives until
-    the end: frozen, the cyclic collector never scans it again. Unfrozen, a full
-    collection holds the GIL while it walks all of it: up to 86 ms in a composed 7-IMU
-    graph, ~30 ms in the simulated rig's process with its bridges, long enough to split
-    one instant's frames and make the joint-angle node publish it NaN. Every process that
-    streams calls this once, after start-up and before the stream starts.
+    * rclpy's logger finds each call site with ``inspect.getframeinfo``, whose first call
+      in a process maps every loaded module to its file: 17-45 ms here, paid by the
+      first warning a callback logs (the first missed deadline published its NaN instant
+      that late). Done here once, it costs nothing later.
+    * Then collect once and move everything alive into the collector's permanent
+      generation: what start-up built (modules, type supports, nodes, a simulated session)
+      lives until the end, and a full collection holds the GIL while it walks all of it:
+      up to 86 ms in a composed 7-IMU graph, ~30 ms in the simulated rig's process with
+      its bridges, long enough to split one instant's frames and make the joint-angle
+      node publish it NaN.
     """
     import gc
+    import inspect
 
+    inspect.getframeinfo(inspect.currentframe())
     gc.collect()
     gc.freeze()
 
@@ -288,7 +294,7 @@ def spin_until_shutdown(executor, context=None) -> None:
     their receive threads, while ``spin_once`` serves them at once.
     """
     import rclpy
-    freeze_startup_heap()
+    prepare_for_streaming()
     interval = os.environ.get("MARCHA_SWITCH_INTERVAL_S")
     if interval:
         sys.setswitchinterval(float(interval))
@@ -337,7 +343,7 @@ def run_node(node_factory, args=None) -> int:
 
 __all__ = ["IMU_QOS", "CALIBRATION_QOS", "JOINT_ANGLES_QOS", "CONTROLLER_QOS", "DIAGNOSTICS_QOS",
            "ParameterError", "SerializedPublisher", "stamp_to_ns", "ns_to_stamp", "declare", "refuse_read_only_changes",
-           "default_environment", "WarningThrottle", "run_node", "make_executor", "spin_until_shutdown", "freeze_startup_heap", "Parameter"]
+           "default_environment", "WarningThrottle", "run_node", "make_executor", "spin_until_shutdown", "prepare_for_streaming", "Parameter"]
 
 
 # --- message conversions (quaternion order goes through imu_driver.rotations) -------------

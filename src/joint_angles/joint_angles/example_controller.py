@@ -28,7 +28,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from imu_driver.contract import TOPIC_JOINT_ANGLES
-from imu_driver.ros_common import CONTROLLER_QOS, default_environment, freeze_startup_heap, stamp_to_ns
+from imu_driver.ros_common import CONTROLLER_QOS, default_environment, prepare_for_streaming, stamp_to_ns
 
 
 def command_for(msg: JointState, joint: str):
@@ -71,9 +71,10 @@ def main(argv=None) -> int:
     rclpy.init()
     node = ExampleController(args.joint)
     start = time.monotonic()
-    # A full garbage collection of everything start-up built pauses this loop for tens
-    # of ms: frozen, the collector leaves it alone (the graph's nodes do the same).
-    freeze_startup_heap()
+    # A full garbage collection of everything start-up built, and rclpy's first warning,
+    # each pause this loop for tens of ms: done before the stream (the graph's nodes do
+    # the same).
+    prepare_for_streaming()
     try:
         while rclpy.ok():
             rclpy.spin_once(node, timeout_sec=0.05)

@@ -49,6 +49,7 @@ from joint_angles.pairing import PendingInstant, instant_for, suppress_uncertain
 _AUTO_DEADLINE_PERIODS = 1.2
 _AUTO_DEADLINE_INITIAL_S = 0.012
 _AUTO_DEADLINE_MIN_S = 0.003
+_TIMING_UPDATE_S = 0.5  # how often the deadline and the all-silent watch follow the measured period
 _LAG_MEMORY_S = 1.0  # a segment that dropped a late sample this recently is "lagging"
 # A stamp this far from the segments streaming right now is a clock fault, not a sample
 # time: accepting it would make every later sample of the others look late (or stale).
@@ -103,7 +104,7 @@ class JointAngleNode(Node):
             self, "deadline_s", 0.0,
             "Wall time (s) an instant waits for a silent segment before it is published with that "
             "segment's joints NaN (after deadline_s to 1.5 x deadline_s). 0 (default): 1.2 sample "
-            "periods, measured from the stamps (12 ms until measured, at least 3 ms).",
+            "periods, measured from the stamps every 0.5 s (12 ms until measured, at least 3 ms).",
             min_value=0.0, max_value=1.0)
         self._deadline_s = self._deadline_param or _AUTO_DEADLINE_INITIAL_S
         sigma_deg = declare(self, "orientation_sigma_deg", 1.0,
@@ -165,6 +166,15 @@ class JointAngleNode(Node):
         # a sample's whole processing, so the timer is cancelled when nothing is pending.
         self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
         self._timer_armed = True
+        # Every segment silent at once (the SYNC master gone, the bus down, all bridges
+        # dead): no instant opens, so no deadline can expire. This one-shot watch, re-armed
+        # by each published instant, fires one period + one deadline after the last one.
+        self._silence_s = self._silence_after_s()
+        self._silence_timer = self.create_timer(self._silence_s, self._on_all_silent)
+        self._silence_timer.cancel()
+        self._all_silent = False
+        # Timers are replaced from a timer of their own, never from inside their callbacks.
+        self.create_timer(_TIMING_UPDATE_S, self._update_timing)
         deadline = (f"{self._deadline_s * 1e3:.1f} ms" if self._deadline_param else
                     f"{_AUTO_DEADLINE_PERIODS:g} sample periods ({self._deadline_s * 1e3:.1f} ms until measured)")
         self.get_logger().info(
@@ -182,7 +192,7 @@ class JointAngleNode(Node):
         for p in params:
             if p.name == "deadline_s":
                 self._deadline_param = float(p.value)
-                self._set_deadline(self._deadline_param or self._auto_deadline_s())
+                self._update_timing()
             elif p.name == "max_uncertainty_deg":
                 self._max_sigma = math.radians(float(p.value))
         return SetParametersResult(successful=True)
@@ -196,15 +206,51 @@ class JointAngleNode(Node):
             return self._deadline_s
         return max(_AUTO_DEADLINE_MIN_S, _AUTO_DEADLINE_PERIODS * min(periods) * 1e-9)
 
-    def _set_deadline(self, deadline_s: float) -> None:
-        """Use ``deadline_s``; the check timer (four per deadline) follows a change over 1 %."""
-        if abs(deadline_s - self._deadline_s) <= 0.01 * self._deadline_s:
-            return
-        self._deadline_s = deadline_s
-        self._timer.cancel()
-        self.destroy_timer(self._timer)
-        self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
-        self._timer_armed = True
+    def _update_timing(self) -> None:
+        """The deadline (the parameter, or automatic) and the all-silent watch from the
+        sample period measured so far; their timers follow a change over 1 %."""
+        deadline_s = self._deadline_param or self._auto_deadline_s()
+        if abs(deadline_s - self._deadline_s) > 0.01 * self._deadline_s:
+            self._deadline_s = deadline_s
+            self._timer.cancel()
+            self.destroy_timer(self._timer)
+            self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
+            self._timer_armed = True
+        silence_s = self._silence_after_s()
+        if abs(silence_s - self._silence_s) > 0.01 * self._silence_s:
+            self._silence_s = silence_s
+            armed = not self._silence_timer.is_canceled()
+            self.destroy_timer(self._silence_timer)
+            self._silence_timer = self.create_timer(silence_s, self._on_all_silent)
+            if not armed:
+                self._silence_timer.cancel()
+
+    def _silence_after_s(self) -> float:
+        """Wall time after the last published instant at which every segment counts as
+        silent: one sample period (the fastest segment's, or the deadline / 1.2 while none
+        is measured) plus the deadline."""
+        periods = [st.period_ns for st in self._state.values() if st.period_ns > 0]
+        period_s = min(periods) * 1e-9 if periods else self._deadline_s / _AUTO_DEADLINE_PERIODS
+        return period_s + self._deadline_s
+
+    def _on_all_silent(self) -> None:
+        self._silence_timer.cancel()
+        if self._pending or self._all_silent:
+            return   # a pending instant has its own deadline
+        self._all_silent = True
+        newest = max((st.newest_ns for st in self._state.values()), default=0)
+        for st in self._state.values():
+            if not st.absent:
+                st.absent = True
+                st.timeouts += 1
+        text = f"NaN: no imu/data from any segment after stamp {newest * 1e-9:.3f} s (all silent: no instant to publish)"
+        for name in self._names:
+            self._joint_status[name] = (DiagnosticsPublisher.ERROR, text)
+        self._warn.warning("all_silent", lambda: (
+            f"no imu/data from any segment for {self._silence_s * 1e3:.1f} ms after instant "
+            f"{newest * 1e-9:.3f} s: nothing to publish until one returns"))
+        self._diag_dirty = True
+        self._publish_diag_if_dirty(time.monotonic(), force=True)
 
     # --- input ---------------------------------------------------------------------------
     def _on_imu(self, data: bytes, seg: str) -> None:
@@ -375,6 +421,10 @@ class JointAngleNode(Node):
         if self._latency_trace is not None:
             self._latency_trace.point(stamp_ns, time.time())
         self._published += 1
+        self._silence_timer.reset()
+        if self._all_silent:
+            self._all_silent = False
+            changed = True
         if changed:
             self._diag_dirty = True
         self._publish_diag_if_dirty(now, force=worse)
@@ -413,8 +463,6 @@ class JointAngleNode(Node):
 
     def _inputs_diag(self):
         now = time.monotonic()
-        if not self._deadline_param:
-            self._set_deadline(self._auto_deadline_s())
         values = {"instants_published": self._published, "instants_incomplete": self._incomplete,
                   "deadline_ms": round(self._deadline_s * 1e3, 2)}
         worst = DiagnosticsPublisher.OK

@@ -136,6 +136,39 @@ def test_the_default_deadline_is_1_2_sample_periods_of_the_stream(harness):
     assert harness.wait_for(lambda: inputs_values().get("deadline_ms") == "6.0", timeout=3.0), inputs_values()
 
 
+def test_every_segment_silent_is_an_error_on_every_joint_then_clears(harness):
+    # No instant opens when every sensor stops at once (the SYNC master or the bus gone):
+    # the all-silent watch says so on /diagnostics, and the joints recover when data return.
+    start_right_leg(harness, deadline_s=0.03, diagnostics_period_s=30.0)
+
+    def joint_statuses():
+        return {st.name.split(": ", 1)[1]: (st.level, st.message) for _, st in harness.diag_statuses()
+                if st.name.startswith("joint_angle_node: ") and not st.name.endswith(": inputs")}
+
+    def send(k0, k1):
+        for k in range(k0, k1):
+            ori, _ = posture(k)
+            for seg in RIGHT_LEG_SEGMENTS:
+                harness.publish(seg, T0_NS + k * PERIOD_NS, ori[seg])
+            time.sleep(0.01)
+    send(0, 30)
+    assert harness.wait_for(lambda: len(harness.joint_states) >= 30, timeout=5.0)
+    t_stop = time.monotonic()
+    assert harness.wait_for(lambda: joint_statuses() and all(
+        level == b"\x02" and "all silent" in msg for level, msg in joint_statuses().values()), timeout=3.0), \
+        joint_statuses()
+    t_report = next(t for t, st in harness.diag_statuses() if "all silent" in st.message)
+    # One period (10 ms) + the 30 ms deadline after the last instant; generous for a loaded machine.
+    assert t_report - t_stop < 0.5
+    assert len(harness.received()) == 30, "no instant is invented while nothing arrives"
+    statuses = joint_statuses()
+    assert "after stamp 1700000000.290 s" in statuses["knee_flexion_r"][1]
+    send(30, 40)
+    assert harness.wait_for(lambda: all(level == b"\x00" for level, _ in joint_statuses().values()), timeout=3.0), \
+        joint_statuses()
+    assert all(math.isfinite(p) for _, m in harness.received()[31:] for p in m.position)
+
+
 def test_bad_parameters_refuse_to_start(harness):
     with pytest.raises(ParameterError, match="segments"):
         JointAngleNode(context=harness.context, parameter_overrides=[Parameter("segments", value=["pelvis", "hand"])])

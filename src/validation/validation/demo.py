@@ -146,7 +146,7 @@ def main(args=None) -> None:
     import rclpy
     from rclpy.utilities import remove_ros_args
 
-    from imu_driver.ros_common import ParameterError, default_environment, freeze_startup_heap, make_executor
+    from imu_driver.ros_common import ParameterError, default_environment, make_executor, prepare_for_streaming
     from validation.graph import DEFAULT_BOARD_IDS, GraphConfig, build_graph, shutdown_graph
 
     argv = sys.argv if args is None else args
@@ -212,7 +212,7 @@ def main(args=None) -> None:
             rig = _RigProgress(node=monitor_node)
             procs, logs = _spawn_stages(cfg, out, segs, ns)
         executor.add_node(monitor_node)
-        freeze_startup_heap()   # composed: the whole graph streams from this loop
+        prepare_for_streaming()   # composed: the whole graph streams from this loop
         t_start = time.monotonic()
         next_line = t_start
         tty = sys.stdout.isatty()
