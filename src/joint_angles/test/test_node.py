@@ -142,8 +142,10 @@ def test_every_segment_silent_is_an_error_on_every_joint_then_clears(harness):
     start_right_leg(harness, deadline_s=0.03, diagnostics_period_s=30.0)
 
     def joint_statuses():
-        return {st.name.split(": ", 1)[1]: (st.level, st.message) for _, st in harness.diag_statuses()
-                if st.name.startswith("joint_angle_node: ") and not st.name.endswith(": inputs")}
+        # Latest status per joint. Called inside wait_for, which holds the harness lock:
+        # read the list directly (diag_statuses() would take the lock again).
+        return {st.name.split(": ", 1)[1]: (st.level, st.message) for _, arr in harness.diagnostics
+                for st in arr.status if st.name.startswith("joint_angle_node: ") and not st.name.endswith(": inputs")}
 
     def send(k0, k1):
         for k in range(k0, k1):
@@ -160,6 +162,7 @@ def test_every_segment_silent_is_an_error_on_every_joint_then_clears(harness):
     t_report = next(t for t, st in harness.diag_statuses() if "all silent" in st.message)
     # One period (10 ms) + the 30 ms deadline after the last instant; generous for a loaded machine.
     assert t_report - t_stop < 0.5
+    time.sleep(0.2)
     assert len(harness.received()) == 30, "no instant is invented while nothing arrives"
     statuses = joint_statuses()
     assert "after stamp 1700000000.290 s" in statuses["knee_flexion_r"][1]
