@@ -95,7 +95,6 @@ class EkfNode(Node):
 
         # DDS readers of imu/data, for composition (add_local_listener): kept by the matched
         # event and re-read at each diagnostics period rather than asked per sample (~10 µs).
-        self._dds_readers = 0
         self.pub = SerializedPublisher(self.create_publisher(
             Imu, contract.TOPIC_IMU, IMU_QOS, event_callbacks=PublisherEventCallbacks(matched=self._on_matched)))
         self._dds_readers = self.pub.get_subscription_count()

@@ -44,7 +44,7 @@ from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
 from joint_angles.pairing import PendingInstant, instant_for, suppress_uncertain
 
 # deadline_s 0 (the default): this many sample periods of the fastest segment, measured
-# from the stamps at each diagnostics period; before that, the initial value; never less
+# from the stamps every _TIMING_UPDATE_S; before that, the initial value; never less
 # than the floor (below it the executor's own jitter would make NaN instants).
 _AUTO_DEADLINE_PERIODS = 1.2
 _AUTO_DEADLINE_INITIAL_S = 0.012
@@ -197,14 +197,19 @@ class JointAngleNode(Node):
                 self._max_sigma = math.radians(float(p.value))
         return SetParametersResult(successful=True)
 
-    def _auto_deadline_s(self) -> float:
-        """``_AUTO_DEADLINE_PERIODS`` periods of the fastest segment (stamps), floored; the
-        current deadline while no period is known. The minimum over segments: one
-        segment's gap does not stretch it."""
+    def _stream_period_s(self):
+        """The fastest segment's sample period from its stamps (s), None while none is
+        measured. The minimum over segments: one segment's gap does not stretch it."""
         periods = [st.period_ns for st in self._state.values() if st.period_ns > 0]
-        if not periods:
+        return min(periods) * 1e-9 if periods else None
+
+    def _auto_deadline_s(self) -> float:
+        """``_AUTO_DEADLINE_PERIODS`` stream periods, floored; the current deadline while no
+        period is known."""
+        period_s = self._stream_period_s()
+        if period_s is None:
             return self._deadline_s
-        return max(_AUTO_DEADLINE_MIN_S, _AUTO_DEADLINE_PERIODS * min(periods) * 1e-9)
+        return max(_AUTO_DEADLINE_MIN_S, _AUTO_DEADLINE_PERIODS * period_s)
 
     def _update_timing(self) -> None:
         """The deadline (the parameter, or automatic) and the all-silent watch from the
@@ -229,8 +234,9 @@ class JointAngleNode(Node):
         """Wall time after the last published instant at which every segment counts as
         silent: one sample period (the fastest segment's, or the deadline / 1.2 while none
         is measured) plus the deadline."""
-        periods = [st.period_ns for st in self._state.values() if st.period_ns > 0]
-        period_s = min(periods) * 1e-9 if periods else self._deadline_s / _AUTO_DEADLINE_PERIODS
+        period_s = self._stream_period_s()
+        if period_s is None:
+            period_s = self._deadline_s / _AUTO_DEADLINE_PERIODS
         return period_s + self._deadline_s
 
     def _on_all_silent(self) -> None:
