@@ -125,6 +125,7 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
         CLOCK_NOTES.append(f"{n_imus} IMUs {rate:g} Hz {mode}: {clock.describe(t_clock0)}")
     valid = [(a, s) for a, s, ok in rx if ok]
     if len(valid) < 10:
+        shutil.rmtree(trace_dir, ignore_errors=True)
         return {"valid": len(valid)}
     arrivals = np.array([a for a, _ in valid])
     stamps = np.array([s for _, s in valid])
@@ -140,8 +141,10 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
            "p50": float(np.percentile(lat_ms, 50)), "p99": float(np.percentile(lat_ms, 99)),
            "max": float(lat_ms.max()), "cpu": cpu, "rss": rss,
            **_steady(stamps, lat_ms)}
-    out.update(_traced(trace_dir, period, stamps.min(), stamps.max()))
-    shutil.rmtree(trace_dir, ignore_errors=True)
+    try:
+        out.update(_traced(trace_dir, period, stamps.min(), stamps.max()))
+    finally:
+        shutil.rmtree(trace_dir, ignore_errors=True)
     return out
 
 
@@ -150,7 +153,7 @@ def _traced(trace_dir, period, first_valid_s, last_valid_s):
     first data frame of an instant entering its ``can_bridge`` → its ``JointState`` leaving
     ``joint_angle_node``, for every instant published between the first and the last valid
     one the probe received (NaN ones included), keys prefixed ``bridge_``."""
-    from imu_driver import latency_trace
+    from imu_driver import latency_trace   # after the environment is set up, as run_config does
     try:
         stamp_ns, lat_s = latency_trace.bridge_to_joint_angles_s(trace_dir, period)
     except (OSError, ValueError) as exc:
