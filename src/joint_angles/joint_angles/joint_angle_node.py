@@ -16,7 +16,7 @@ Pairing (depends only on stamps, so a replay pairs as the live run did):
   publisher, so the older one will not come), or the segment is known absent;
 * otherwise it is published ``deadline_s`` (to 1.5 x ``deadline_s``: two-phase timer
   check) after its first sample arrived, with the joints of the missing segments NaN
-  (``deadline_s`` 0, the default: 1.2 sample periods, measured from the stamps);
+  (``deadline_s`` 12 ms by default; 0: 1.2 sample periods, measured from the stamps);
   a segment that missed a deadline is *absent* and no longer waited for until it
   sends again;
 * a sample for an instant already published is dropped and counted (lagging).
@@ -43,7 +43,7 @@ from imu_driver.rotations import xyzw_values_to_wxyz
 from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
 from joint_angles.pairing import PendingInstant, instant_for, suppress_uncertain
 
-# deadline_s 0 (the default): this many sample periods of the fastest segment, measured
+# deadline_s 0 (automatic): this many sample periods of the fastest segment, measured
 # from the stamps every _TIMING_UPDATE_S; before that, the initial value; never less
 # than the floor (below it the executor's own jitter would make NaN instants).
 _AUTO_DEADLINE_PERIODS = 1.2
@@ -100,11 +100,13 @@ class JointAngleNode(Node):
         tol = declare(self, "sync_tolerance_s", 0.002,
                       "Largest stamp difference (s) between any two segments' samples of one instant; "
                       "keep it below half the sample period.", read_only=True, min_value=0.0, max_value=0.1)
+        # 12 ms by default, not the automatic 1.2 periods: at 200 Hz those 6 ms dropped
+        # 0.05-0.4 % of instants on a loaded 2-core host (benchmarks/graph_latency.py, load_suite.py).
         self._deadline_param = declare(
-            self, "deadline_s", 0.0,
+            self, "deadline_s", 0.012,
             "Wall time (s) an instant waits for a silent segment before it is published with that "
-            "segment's joints NaN (after deadline_s to 1.5 x deadline_s). 0 (default): 1.2 sample "
-            "periods, measured from the stamps every 0.5 s (12 ms until measured, at least 3 ms).",
+            "segment's joints NaN (after deadline_s to 1.5 x deadline_s). 0: automatic, 1.2 sample "
+            "periods measured from the stamps every 0.5 s (12 ms until measured, at least 3 ms).",
             min_value=0.0, max_value=1.0)
         self._deadline_s = self._deadline_param or _AUTO_DEADLINE_INITIAL_S
         sigma_deg = declare(self, "orientation_sigma_deg", 1.0,

@@ -119,21 +119,26 @@ def test_a_tolerance_not_below_half_the_sample_period_is_an_error(harness):
         for _, arr in harness.diagnostics for st in arr.status), timeout=3.0)
 
 
-def test_the_default_deadline_is_1_2_sample_periods_of_the_stream(harness):
-    # 200 Hz stamps: the deadline becomes 6 ms at the next diagnostics period (12 ms before),
-    # so a silent sensor shows within two periods at any rate.
-    start_right_leg(harness, diagnostics_period_s=0.2)
-    period_ns = 5_000_000
+def _inputs_values(harness):
+    """Key values of the latest ``inputs`` status (read inside wait_for: no harness lock)."""
+    got = [st for _, arr in harness.diagnostics for st in arr.status if st.name.endswith(": inputs")]
+    return {kv.key: kv.value for kv in got[-1].values} if got else {}
 
-    def inputs_values():
-        got = [st for _, arr in harness.diagnostics for st in arr.status if st.name.endswith(": inputs")]
-        return {kv.key: kv.value for kv in got[-1].values} if got else {}
+
+@pytest.mark.parametrize("params,expected_ms", [
+    ({"deadline_s": 0.0}, "6.0"),   # automatic: 1.2 periods of 200 Hz stamps (12 ms until measured)
+    ({}, "12.0"),                   # the default: 12 ms whatever the rate
+])
+def test_the_deadline_in_use_at_200_hz(harness, params, expected_ms):
+    start_right_leg(harness, diagnostics_period_s=0.2, **params)
     for k in range(120):
         ori, _ = posture(k)
         for seg in RIGHT_LEG_SEGMENTS:
-            harness.publish(seg, T0_NS + k * period_ns, ori[seg])
+            harness.publish(seg, T0_NS + k * 5_000_000, ori[seg])
         time.sleep(0.005)
-    assert harness.wait_for(lambda: inputs_values().get("deadline_ms") == "6.0", timeout=3.0), inputs_values()
+    time.sleep(0.6)   # past a timing update (every 0.5 s)
+    assert harness.wait_for(lambda: _inputs_values(harness).get("deadline_ms") == expected_ms, timeout=3.0), \
+        _inputs_values(harness)
 
 
 def test_every_segment_silent_is_an_error_on_every_joint_then_clears(harness):
