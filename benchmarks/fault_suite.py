@@ -340,9 +340,12 @@ def analyse(run: Run, ctl: gh.ControllerLog):
         # First new WARN/ERROR about this fault after the injection.
         segs = ev["segments"]
         first, first_ja = None, None
+        deadline_ms = None   # joint_angle_node's deadline in use before the fault
         for r in diag:
             if r["t"] < t0:
                 prev_level[r["d"]] = (r["l"], r["m"])
+                if "deadline_ms" in r.get("v", {}):
+                    deadline_ms = float(r["v"]["deadline_ms"])
                 continue
             # The next fault's reports are not about this one; a killed recorder may only be
             # noticed when its DDS lease expires: up to the next fault.
@@ -381,7 +384,7 @@ def analyse(run: Run, ctl: gh.ControllerLog):
             "name": ev["name"], "msgs": int(w.sum()),
             "nan_share": float((~finite[w][:, aff]).any(axis=1).mean()) if w.any() and aff.any() else math.nan,
             "stale": int(stale[w].sum()), "far": int(far[w].sum()), "gap": float(gaps.max()),
-            "diag": first, "diag_ja": first_ja, "diag_ja_due_periods": ja_due,
+            "diag": first, "diag_ja": first_ja, "diag_ja_due_periods": ja_due, "deadline_ms": deadline_ms,
             "recovery": t_rec - t1 if math.isfinite(t_rec) else math.nan, "recovery_bound": t_next - t1,
             "raw_lost": raw_lost, "raw_delivered": int(dl.sum()), "ja_lost": ja_lost, "ja_complete": int(complete.sum()),
             "stamp_err_ms": float(stamp_err[w].max() * 1e3) if w.any() else math.nan,
@@ -440,12 +443,14 @@ def format_table(base, rows, total, run, codes, bag_notes, wall_s):
     out.append("")
     out.append("| fault | msgs | affected NaN | stale valid (must be 0) | >10° off | longest gap s | stamp error max ms | "
                "first /diagnostics s (node) | joint_angle_node diag s | same, periods after the first missing "
-               "sample's instant | recovery s | bag lost raw / joint_angles |")
+               "sample's instant (joint_angle_node's deadline before the fault) | recovery s | bag lost raw / joint_angles |")
     out.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         d = f"{r['diag'][0]:.3f} ({r['diag'][1]})" if r["diag"] else "none"
         dj = f"{r['diag_ja']:.3f}" if r["diag_ja"] is not None else "none"
         dd = f"{r['diag_ja_due_periods']:.2f}" if r.get("diag_ja_due_periods") is not None else "-"
+        if r.get("deadline_ms") is not None and dd != "-":
+            dd += f" ({r['deadline_ms']:.1f} ms)"
         rec = f"{r['recovery']:.2f}" if math.isfinite(r["recovery"]) else f"> {r['recovery_bound']:.0f}"
         nan = f"{100 * r['nan_share']:.1f} %" if math.isfinite(r["nan_share"]) else "-"
         out.append(f"| {r['name']} | {r['msgs']} | {nan} | {r['stale']} | {r['far']} | {r['gap']:.2f} | "

@@ -309,7 +309,7 @@ class Processes:
 # --------------------------------------------------------------------------- controller process
 
 _DIAG_KEYS = ("clock_period_s", "clock_steps", "dropped_samples", "duplicates", "malformed_frames",
-              "unknown_ids", "bus_state", "bus_reopens", "heading_reference")
+              "unknown_ids", "bus_state", "bus_reopens", "heading_reference", "deadline_ms", "arrival_spread_max_ms")
 
 
 def controller_main(argv=None) -> int:

@@ -165,9 +165,17 @@ def _traced(trace_dir, period, first_valid_s, last_valid_s):
         return {}
     t, lat_ms = t[sel], lat_s[sel] * 1e3
     steady = _steady(t, lat_ms)
-    return {"bridge_p50": float(np.percentile(lat_ms, 50)), "bridge_p99": float(np.percentile(lat_ms, 99)),
-            "bridge_max": float(lat_ms.max()), "bridge_n": int(sel.sum()),
-            **{f"bridge_{k}": v for k, v in steady.items()}}
+    out = {"bridge_p50": float(np.percentile(lat_ms, 50)), "bridge_p99": float(np.percentile(lat_ms, 99)),
+           "bridge_max": float(lat_ms.max()), "bridge_n": int(sel.sum()),
+           **{f"bridge_{k}": v for k, v in steady.items()}}
+    spreads = latency_trace.load(trace_dir)["instant_spread"]
+    if spreads:
+        s_t = np.concatenate([a for a, _, _ in spreads]) * 1e-9
+        s_ms = np.concatenate([b for _, b, _ in spreads])[s_t >= first_valid_s + WARM_UP_S] * 1e3
+        if len(s_ms) >= 10:
+            out.update(spread_p99=float(np.percentile(s_ms, 99)), spread_p999=float(np.percentile(s_ms, 99.9)),
+                       spread_max=float(s_ms.max()))
+    return out
 
 
 def _steady(stamps, lat_ms):
@@ -190,7 +198,7 @@ def _table(rows) -> str:
     head = (f"{'':23s}| {'bridge → out, ms':^27s} | {'sample → controller, ms':^27s} |\n"
             f"{'IMUs':>4s} {'rate Hz':>7s} {'mode':>9s} | {'p50':>6s} {'p99':>6s} {'max':>6s} {'st.p99':>6s} | "
             f"{'p50':>6s} {'p99':>6s} {'max':>6s} {'st.p99':>6s} | {'warm-up':>7s} {'dropped':>8s} "
-            f"{'CPU cores':>9s} {'RSS MB':>7s} {'valid':>6s}")
+            f"{'CPU cores':>9s} {'RSS MB':>7s} {'valid':>6s} | {'spread p99':>10s} {'p99.9':>6s} {'max':>6s}")
     lines = [head]
     for n, rate, mode, r in rows:
         if "p50" not in r:
@@ -198,7 +206,8 @@ def _table(rows) -> str:
             continue
         lines.append(f"{n:4d} {rate:7g} {mode:>9s} | {f(r, 'bridge_p50')} {f(r, 'bridge_p99')} {f(r, 'bridge_max')} "
                      f"{f(r, 'bridge_p99_steady')} | {f(r, 'p50')} {f(r, 'p99')} {f(r, 'max')} {f(r, 'p99_steady')} | "
-                     f"{f(r, 'max_warm_up', 7)} {100 * r['dropped']:7.2f}% {r['cpu']:9.2f} {r['rss']:7.0f} {r['valid']:6d}")
+                     f"{f(r, 'max_warm_up', 7)} {100 * r['dropped']:7.2f}% {r['cpu']:9.2f} {r['rss']:7.0f} {r['valid']:6d} | "
+                     f"{f(r, 'spread_p99', 10)} {f(r, 'spread_p999')} {f(r, 'spread_max')}")
     return "\n".join(lines)
 
 
@@ -233,7 +242,9 @@ def main() -> int:
           f"sample → controller: the boards' nominal sample instant (header.stamp) → arrival in a "
           f"subscriber in another process (this one). steady: from {WARM_UP_S:g} s after the first valid "
           "instant; warm-up: the largest sample → controller latency before it (the instants that queued "
-          "while the calibration was accepted and every EKF resolved its heading offset).")
+          "while the calibration was accepted and every EKF resolved its heading offset). spread (steady, ms): "
+          "from the first to the last sample of an instant every segment delivered arriving at "
+          "joint_angle_node, what its deadline_s has to cover.")
     for note in CLOCK_NOTES:
         print(note)
     return 0

@@ -279,10 +279,12 @@ class CanBridgeNode(Node):
                   float(vg[0]), 0.0, 0.0, 0.0, float(vg[1]), 0.0, 0.0, 0.0, float(vg[2]),
                   float(a[0]), float(a[1]), float(a[2]),
                   float(va[0]), 0.0, 0.0, 0.0, float(va[1]), 0.0, 0.0, 0.0, float(va[2]))
+        # Traced before the publish: a node being destroyed writes its trace while this
+        # thread may still run, and every sample a subscriber got must be in it.
+        if self._latency_trace is not None:
+            self._latency_trace.point(ns, sample.first_rx_s)
         try:
             self.raw_pub.publish(encode_imu(ns // 1_000_000_000, ns % 1_000_000_000, self._frame_id_bytes, values))
-            if self._latency_trace is not None:
-                self._latency_trace.point(ns, sample.first_rx_s)
         except Exception as exc:  # noqa: BLE001 - context shutting down while the thread runs
             if not self._stop.is_set() and self.context.ok():
                 self._warn.warning("publish", f"publish failed: {exc}")

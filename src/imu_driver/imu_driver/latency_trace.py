@@ -9,8 +9,10 @@ memory and writes them at shutdown to ``<dir>/<kind>-<name>-<pid>.npz`` (arrays 
 int64 and ``wall_s`` float64). Unset (the default), nodes hold ``None`` and pay one ``is
 None`` test per sample.
 
-Kinds: ``bridge_in`` (stamp of the published sample, receive time of its first data frame)
-and ``joint_angles_out`` (stamp of the published instant, time its publish returned).
+Kinds: ``bridge_in`` (stamp of the published sample, receive time of its first data frame),
+``joint_angles_out`` (stamp of the published instant, time its publish returned) and
+``instant_spread`` (stamp of an instant every segment delivered, wall time from its first
+sample's arrival at the joint-angle node to its last's: what a deadline has to cover).
 :func:`load` reads a directory back. No rclpy here: the benchmark reads the files with
 numpy alone.
 """
@@ -25,7 +27,7 @@ import threading
 import numpy as np
 
 ENV = "MARCHA_LATENCY_TRACE"
-KINDS = ("bridge_in", "joint_angles_out")
+KINDS = ("bridge_in", "joint_angles_out", "instant_spread")
 
 
 class LatencyTrace:

@@ -14,9 +14,10 @@ Pairing (depends only on stamps, so a replay pairs as the live run did):
 * an instant is published, oldest first, as soon as every segment has either
   delivered its sample or delivered a newer one (RELIABLE delivery is in order per
   publisher, so the older one will not come), or the segment is known absent;
-* otherwise it is published ``deadline_s`` (to 1.5 x ``deadline_s``: two-phase timer
-  check) after its first sample arrived, with the joints of the missing segments NaN
-  (``deadline_s`` 12 ms by default; 0: 1.2 sample periods, measured from the stamps);
+* otherwise it is published one deadline (plus a 0.3 ms grace, see ``_on_deadline``)
+  after its first sample arrived, with the joints of the missing segments NaN
+  (``deadline_s``; by default automatic: one sample period, or 1.5 x the largest arrival
+  spread of an instant in the last 5 s if longer, within 3-12 ms);
   a segment that missed a deadline is *absent* and no longer waited for until it
   sends again;
 * a sample for an instant already published is dropped and counted (lagging).
@@ -26,7 +27,9 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections import deque
 
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
@@ -43,13 +46,22 @@ from imu_driver.rotations import xyzw_values_to_wxyz
 from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
 from joint_angles.pairing import PendingInstant, instant_for, suppress_uncertain
 
-# deadline_s 0 (automatic): this many sample periods of the fastest segment, measured
-# from the stamps every _TIMING_UPDATE_S; before that, the initial value; never less
-# than the floor (below it the executor's own jitter would make NaN instants).
-_AUTO_DEADLINE_PERIODS = 1.2
-_AUTO_DEADLINE_INITIAL_S = 0.012
+# deadline_s 0 (automatic, the default): this many sample periods of the fastest segment
+# (from the stamps), or this many times the largest arrival spread of the last
+# _SPREAD_MEMORY_S if that is longer, within the floor (below it the executor's own
+# jitter makes NaN instants) and the ceiling (the fixed default of sessions before);
+# the ceiling until a period is measured.
+_AUTO_DEADLINE_PERIODS = 1.0
+_AUTO_DEADLINE_SPREADS = 1.5
 _AUTO_DEADLINE_MIN_S = 0.003
+_AUTO_DEADLINE_MAX_S = 0.012
+_SPREAD_MEMORY_S = 5.0
+_RECENT_INSTANTS = 16   # published instants remembered, to tell how late a late sample was
 _TIMING_UPDATE_S = 0.5  # how often the deadline and the all-silent watch follow the measured period
+# An instant found past its deadline times out this much later, after the executor has
+# taken whatever samples were already queued (see _on_deadline).
+_DEADLINE_GRACE_S = 0.0003
+_DIAG_MIN_INTERVAL_S = 0.01  # recoveries reach /diagnostics at most this often
 _LAG_MEMORY_S = 1.0  # a segment that dropped a late sample this recently is "lagging"
 # A stamp this far from the segments streaming right now is a clock fault, not a sample
 # time: accepting it would make every later sample of the others look late (or stale).
@@ -59,12 +71,13 @@ _STREAMING_WALL_S = 0.5  # a segment is "streaming" if it delivered this recentl
 
 class _Instant(PendingInstant):
     # key_ns / max_ns: earliest / latest member stamp (see joint_angles.pairing)
-    __slots__ = ("first_wall", "overdue", "headers", "sigmas")
+    __slots__ = ("first_wall", "last_wall", "overdue", "headers", "sigmas")
 
     def __init__(self, key_ns: int, first_wall: float):
         super().__init__(key_ns)
         self.first_wall = first_wall
-        self.overdue = False   # past the deadline at a timer tick: times out at the next one
+        self.last_wall = first_wall   # arrival of its latest sample (monotonic s)
+        self.overdue = False   # past its deadline when the timer fired: times out after the grace
         self.samples = {}   # seg -> w,x,y,z quaternion
         self.headers = {}   # seg -> (stamp ns, header sec, nanosec, frame_id bytes)
         self.sigmas = {}    # seg -> 1-sigma inclination (rad) from orientation_covariance
@@ -100,15 +113,23 @@ class JointAngleNode(Node):
         tol = declare(self, "sync_tolerance_s", 0.002,
                       "Largest stamp difference (s) between any two segments' samples of one instant; "
                       "keep it below half the sample period.", read_only=True, min_value=0.0, max_value=0.1)
-        # 12 ms by default, not the automatic 1.2 periods: at 200 Hz those 6 ms dropped
-        # 0.05-0.4 % of instants on a loaded 2-core host (benchmarks/graph_latency.py, load_suite.py).
+        # Automatic by default: a fixed 12 ms is 2.4 periods at 200 Hz, too long to report a
+        # missing sensor within two; a deadline from the period alone (1.2 periods) dropped
+        # instants on a loaded host whose samples of one instant arrived further apart
+        # (benchmarks/load_suite.py), hence the spread term.
         self._deadline_param = declare(
-            self, "deadline_s", 0.012,
+            self, "deadline_s", 0.0,
             "Wall time (s) an instant waits for a silent segment before it is published with that "
-            "segment's joints NaN (after deadline_s to 1.5 x deadline_s). 0: automatic, 1.2 sample "
-            "periods measured from the stamps every 0.5 s (12 ms until measured, at least 3 ms).",
+            "segment's joints NaN (0.3 ms later, the time to take queued samples). 0: automatic, "
+            "one sample period (from the stamps) or 1.5 x the largest spread between an instant's first "
+            "and last sample arriving in the last 5 s if longer, within 3-12 ms (12 ms until measured).",
             min_value=0.0, max_value=1.0)
-        self._deadline_s = self._deadline_param or _AUTO_DEADLINE_INITIAL_S
+        self._deadline_s = self._deadline_param or _AUTO_DEADLINE_MAX_S
+        # Arrival spread (s) of the instants: the largest per _TIMING_UPDATE_S, the last
+        # _SPREAD_MEMORY_S of them; late samples count with how late they came.
+        self._spread_now = 0.0
+        self._spreads = deque(maxlen=int(round(_SPREAD_MEMORY_S / _TIMING_UPDATE_S)))
+        self._recent = deque(maxlen=_RECENT_INSTANTS)   # (key_ns, first_wall) of published instants
         sigma_deg = declare(self, "orientation_sigma_deg", 1.0,
                             "1-sigma inclination error (deg) of an input orientation whose "
                             "orientation_covariance is unknown (-1), for the published uncertainty.",
@@ -151,6 +172,7 @@ class JointAngleNode(Node):
         self._pub = SerializedPublisher(self.create_publisher(JointState, TOPIC_JOINT_ANGLES, JOINT_ANGLES_QOS))
         self._names_cdr = encode_string_sequence(self._names)
         self._latency_trace = latency_trace.from_environment("joint_angles_out", self.get_fully_qualified_name())
+        self._spread_trace = latency_trace.from_environment("instant_spread", self.get_fully_qualified_name())
         # Only the incompatible-QoS event per subscription (a useful warning), not rclpy's
         # default set: every event handler is one more waitable the executor rebuilds its
         # wait set with on each wake-up, i.e. per message.
@@ -163,22 +185,27 @@ class JointAngleNode(Node):
         for name in self._names:
             self._diag.add_task(name, lambda name=name: self._joint_diag(name))
         self._diag.add_task("inputs", self._inputs_diag)
-        # Deadline checks four times per deadline (a silent segment shows within 1.5
-        # deadlines), but only while something waits: each executor wake-up costs more than
-        # a sample's whole processing, so the timer is cancelled when nothing is pending.
-        self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
-        self._timer_armed = True
+        # One timer, set to the next thing due: the oldest pending instant's deadline (or
+        # its grace), else a held-back /diagnostics update; cancelled when nothing is due
+        # (each executor wake-up costs more than a sample's whole processing). On the
+        # steady clock: deadlines are wall-time intervals, a system clock step or a
+        # replay's /clock must not move them.
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timer = self.create_timer(self._deadline_s, self._on_deadline, clock=self._steady, autostart=False)
+        self._timer_due = None   # monotonic s it fires at; None: cancelled; -1: just fired
         # Every segment silent at once (the SYNC master gone, the bus down, all bridges
         # dead): no instant opens, so no deadline can expire. This one-shot watch, re-armed
         # by each published instant, fires one period + one deadline after the last one.
         self._silence_s = self._silence_after_s()
-        self._silence_timer = self.create_timer(self._silence_s, self._on_all_silent)
-        self._silence_timer.cancel()
+        self._silence_timer = self.create_timer(self._silence_s, self._on_all_silent, clock=self._steady,
+                                                autostart=False)
         self._all_silent = False
-        # Timers are replaced from a timer of their own, never from inside their callbacks.
-        self.create_timer(_TIMING_UPDATE_S, self._update_timing)
+        # The deadline and the all-silent watch follow the measured sample period.
+        self.create_timer(_TIMING_UPDATE_S, self._on_timing_tick, clock=self._steady)
         deadline = (f"{self._deadline_s * 1e3:.1f} ms" if self._deadline_param else
-                    f"{_AUTO_DEADLINE_PERIODS:g} sample periods ({self._deadline_s * 1e3:.1f} ms until measured)")
+                    f"automatic ({_AUTO_DEADLINE_PERIODS:g} sample periods or {_AUTO_DEADLINE_SPREADS:g} x the "
+                    f"arrival spread, {_AUTO_DEADLINE_MIN_S * 1e3:g}-{_AUTO_DEADLINE_MAX_S * 1e3:g} ms; "
+                    f"{self._deadline_s * 1e3:.1f} ms until measured)")
         self.get_logger().info(
             f"joint angles {', '.join(self._names)} from {', '.join(self._segments)}; "
             f"sync tolerance {tol * 1e3:.1f} ms, deadline {deadline}, "
@@ -205,40 +232,53 @@ class JointAngleNode(Node):
         periods = [st.period_ns for st in self._state.values() if st.period_ns > 0]
         return min(periods) * 1e-9 if periods else None
 
+    def _recent_spread_s(self) -> float:
+        """The largest arrival spread (s) of the last ``_SPREAD_MEMORY_S``."""
+        return max(self._spread_now, max(self._spreads, default=0.0))
+
     def _auto_deadline_s(self) -> float:
-        """``_AUTO_DEADLINE_PERIODS`` stream periods, floored; the current deadline while no
+        """The automatic deadline (s): see ``_AUTO_DEADLINE_*``; the ceiling while no
         period is known."""
         period_s = self._stream_period_s()
         if period_s is None:
-            return self._deadline_s
-        return max(_AUTO_DEADLINE_MIN_S, _AUTO_DEADLINE_PERIODS * period_s)
+            return _AUTO_DEADLINE_MAX_S
+        wanted = max(_AUTO_DEADLINE_PERIODS * period_s, _AUTO_DEADLINE_SPREADS * self._recent_spread_s())
+        return min(_AUTO_DEADLINE_MAX_S, max(_AUTO_DEADLINE_MIN_S, wanted))
+
+    def _note_spread(self, spread_s: float) -> None:
+        """An instant's samples arrived ``spread_s`` apart (or a late one that much after
+        the instant's first): an automatic deadline rises at once to cover it, and falls
+        back only once it is ``_SPREAD_MEMORY_S`` old."""
+        if spread_s > self._spread_now:
+            self._spread_now = spread_s
+            if not self._deadline_param and _AUTO_DEADLINE_SPREADS * spread_s > self._deadline_s:
+                self._deadline_s = self._auto_deadline_s()
+
+    def _on_timing_tick(self) -> None:
+        """Every ``_TIMING_UPDATE_S``: the arrival spreads move on one slot, then the
+        timing follows what was measured."""
+        self._spreads.append(self._spread_now)
+        self._spread_now = 0.0
+        self._update_timing()
 
     def _update_timing(self) -> None:
         """The deadline (the parameter, or automatic) and the all-silent watch from the
-        sample period measured so far; their timers follow a change over 1 %."""
-        deadline_s = self._deadline_param or self._auto_deadline_s()
-        if abs(deadline_s - self._deadline_s) > 0.01 * self._deadline_s:
-            self._deadline_s = deadline_s
-            self._timer.cancel()
-            self.destroy_timer(self._timer)
-            self._timer = self.create_timer(max(self._deadline_s / 4.0, 0.001), self._on_timer)
-            self._timer_armed = True
+        sample period and the arrival spreads measured so far (the silence watch follows
+        a change over 1 %). The next instant's timer is set with the new deadline."""
+        self._deadline_s = self._deadline_param or self._auto_deadline_s()
         silence_s = self._silence_after_s()
         if abs(silence_s - self._silence_s) > 0.01 * self._silence_s:
             self._silence_s = silence_s
-            armed = not self._silence_timer.is_canceled()
-            self.destroy_timer(self._silence_timer)
-            self._silence_timer = self.create_timer(silence_s, self._on_all_silent)
-            if not armed:
-                self._silence_timer.cancel()
+            # Takes effect at its next reset (the next published instant).
+            self._silence_timer.timer_period_ns = int(silence_s * 1e9)
 
     def _silence_after_s(self) -> float:
         """Wall time after the last published instant at which every segment counts as
-        silent: one sample period (the fastest segment's, or the deadline / 1.2 while none
-        is measured) plus the deadline."""
+        silent: one sample period (the fastest segment's, or the deadline while none is
+        measured) plus the deadline."""
         period_s = self._stream_period_s()
         if period_s is None:
-            period_s = self._deadline_s / _AUTO_DEADLINE_PERIODS
+            period_s = self._deadline_s
         return period_s + self._deadline_s
 
     def _on_all_silent(self) -> None:
@@ -294,6 +334,7 @@ class JointAngleNode(Node):
                 f"segments' ({st.bad_stamp} rejected)"))
             return
         if self._last_published_ns is not None and t_ns <= self._last_published_ns + self._tol_ns:
+            self._note_late_arrival(t_ns, now)
             if st.absent:
                 # Back from silence: its first sample may be for an instant already out.
                 st.absent = False
@@ -316,6 +357,7 @@ class JointAngleNode(Node):
             st.newest_ns = t_ns
         q = xyzw_values_to_wxyz(v[ORIENTATION])
         instant = self._instant_for(t_ns, seg, now)
+        instant.last_wall = now
         instant.samples[seg] = q
         instant.headers[seg] = (t_ns, sec, nanosec, frame_id)
         cov = v[ORIENTATION_COVARIANCE]
@@ -325,16 +367,36 @@ class JointAngleNode(Node):
         elif cov[0] > 0.0 or cov[4] > 0.0:  # all zeros means "unknown": use the parameter
             instant.sigmas[seg] = math.sqrt(max(cov[0], cov[4]))  # about world x / y: inclination
         self._flush(now)
-        self._arm_timer()
+        self._arm_timer(now)
 
-    def _arm_timer(self) -> None:
-        needed = bool(self._pending) or self._diag_dirty
-        if needed and not self._timer_armed:
-            self._timer.reset()
-            self._timer_armed = True
-        elif not needed and self._timer_armed:
+    def _note_late_arrival(self, t_ns: int, now: float) -> None:
+        """A sample for an instant already published: how long after that instant's first
+        sample it came counts as an arrival spread (it was published without it)."""
+        for key_ns, first_wall in reversed(self._recent):
+            if abs(t_ns - key_ns) <= self._tol_ns:
+                self._note_spread(now - first_wall)
+                return
+
+    def _arm_timer(self, now: float) -> None:
+        """Set the timer to what is due next; a no-op while that stays the same (the
+        common case: later instants open while the oldest waits)."""
+        if self._pending:
+            inst = self._pending[0]
+            due = now + _DEADLINE_GRACE_S if inst.overdue else inst.first_wall + self._deadline_s
+        elif self._diag_dirty:
+            due = self._last_extra_diag + _DIAG_MIN_INTERVAL_S
+        else:
+            due = None
+        if due == self._timer_due:
+            return
+        self._timer_due = due
+        if due is None:
             self._timer.cancel()
-            self._timer_armed = False
+            return
+        # rcl applies a new period at the next reset: fires a period after it. The clock is
+        # read again here, after this callback's work.
+        self._timer.timer_period_ns = max(int((due - time.monotonic()) * 1e9), 1000)
+        self._timer.reset()
 
     def _stamp_plausible(self, seg: str, t_ns: int, now: float) -> bool:
         """False for a stamp far from those of the other segments streaming right now.
@@ -359,18 +421,19 @@ class JointAngleNode(Node):
     def _instant_for(self, t_ns: int, seg: str, now: float) -> _Instant:
         return instant_for(self._pending, t_ns, seg, self._tol_ns, lambda key_ns: _Instant(key_ns, now))
 
-    def _on_timer(self) -> None:
+    def _on_deadline(self) -> None:
         # Two-phase timeout: an instant found past its deadline is only marked, and times
-        # out at the next tick. The executor runs a ready timer before ready
-        # subscriptions, so on a busy CPU the missing sample may already be queued:
-        # it gets one pass of the subscriptions to complete the instant first.
+        # out a grace later. An executor may run a ready timer before ready subscriptions
+        # (the SingleThreadedExecutor does), so on a busy CPU the missing sample may
+        # already be queued: it gets one pass of the subscriptions to complete the instant.
         now = time.monotonic()
+        self._timer_due = -1.0   # fired: a periodic rcl timer, re-set or cancelled below
         self._flush(now, timeouts=True)
         for inst in self._pending:
-            if now - inst.first_wall >= self._deadline_s:
+            if now - inst.first_wall >= self._deadline_s - 1e-4:   # 0.1 ms: clock reads apart
                 inst.overdue = True
         self._publish_diag_if_dirty(now)
-        self._arm_timer()
+        self._arm_timer(now)
 
     def _flush(self, now: float, timeouts: bool = False) -> None:
         while self._pending:
@@ -401,8 +464,15 @@ class JointAngleNode(Node):
         sample = self._estimator.update_wxyz(stamp_ns * 1e-9, inst.samples, inst.sigmas)
         if self._last_published_ns is None or inst.key_ns > self._last_published_ns:
             self._last_published_ns = inst.key_ns
-        if len(inst.samples) < len(self._segments):
+        self._recent.append((inst.key_ns, inst.first_wall))
+        if len(inst.samples) < self._n_segments:
             self._incomplete += 1
+        else:
+            spread_s = inst.last_wall - inst.first_wall
+            if spread_s > self._spread_now:
+                self._note_spread(spread_s)
+            if self._spread_trace is not None:
+                self._spread_trace.point(inst.key_ns, spread_s)
         for s, q in inst.samples.items():
             if not math.isfinite(q[0] + q[1] + q[2] + q[3]):  # NaN or inf in any component
                 self._state[s].non_finite += 1
@@ -441,7 +511,7 @@ class JointAngleNode(Node):
         # A joint changed state: tell /diagnostics now, not at the next summary. A joint
         # getting worse is always told at once; recoveries at most once per 10 ms (a
         # flapping input would flood it), the rest follows from the deadline timer.
-        if self._diag_dirty and (force or now - self._last_extra_diag >= 0.01):
+        if self._diag_dirty and (force or now - self._last_extra_diag >= _DIAG_MIN_INTERVAL_S - 1e-4):
             self._diag_dirty = False
             self._last_extra_diag = now
             self._diag.publish()
@@ -472,7 +542,8 @@ class JointAngleNode(Node):
     def _inputs_diag(self):
         now = time.monotonic()
         values = {"instants_published": self._published, "instants_incomplete": self._incomplete,
-                  "deadline_ms": round(self._deadline_s * 1e3, 2)}
+                  "deadline_ms": round(self._deadline_s * 1e3, 2),
+                  "arrival_spread_max_ms": round(self._recent_spread_s() * 1e3, 2)}
         worst = DiagnosticsPublisher.OK
         silent = []
         for s, st in self._state.items():
@@ -497,8 +568,9 @@ class JointAngleNode(Node):
         return worst, "all segments streaming", values
 
     def destroy_node(self):
-        if self._latency_trace is not None:
-            self._latency_trace.close()
+        for trace in (self._latency_trace, self._spread_trace):
+            if trace is not None:
+                trace.close()
         return super().destroy_node()
 
 

@@ -125,20 +125,79 @@ def _inputs_values(harness):
     return {kv.key: kv.value for kv in got[-1].values} if got else {}
 
 
-@pytest.mark.parametrize("params,expected_ms", [
-    ({"deadline_s": 0.0}, "6.0"),   # automatic: 1.2 periods of 200 Hz stamps (12 ms until measured)
-    ({}, "12.0"),                   # the default: 12 ms whatever the rate
-])
-def test_the_deadline_in_use_at_200_hz(harness, params, expected_ms):
-    start_right_leg(harness, diagnostics_period_s=0.2, **params)
+def _stream_200_hz(harness, k0, k1, foot_lag_ticks=0):
+    """Right-leg samples ``k0..k1-1`` at 200 Hz in real time, in 2.5 ms ticks; each foot
+    sample ``foot_lag_ticks`` ticks after the other segments' samples of its instant."""
+    others = [s for s in RIGHT_LEG_SEGMENTS if s != "foot_r"]
+    start = time.monotonic()
+    for tick in range(2 * (k1 - k0) + foot_lag_ticks):
+        delay = start + tick * 0.0025 - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        if tick % 2 == 0 and tick < 2 * (k1 - k0):
+            k = k0 + tick // 2
+            ori, _ = posture(k)
+            for seg in others:
+                harness.publish(seg, T0_NS + k * 5_000_000, ori[seg])
+        if tick >= foot_lag_ticks and (tick - foot_lag_ticks) % 2 == 0:
+            k = k0 + (tick - foot_lag_ticks) // 2
+            ori, _ = posture(k)
+            harness.publish("foot_r", T0_NS + k * 5_000_000, ori["foot_r"])
+
+
+def test_the_deadline_in_use_at_200_hz(harness):
+    # Automatic by default: one period of 200 Hz stamps (5 ms), unless the samples of an
+    # instant arrived further apart (1.5 x their spread, which the status reports).
+    start_right_leg(harness, diagnostics_period_s=0.2)
     for k in range(120):
         ori, _ = posture(k)
         for seg in RIGHT_LEG_SEGMENTS:
             harness.publish(seg, T0_NS + k * 5_000_000, ori[seg])
         time.sleep(0.005)
     time.sleep(0.6)   # past a timing update (every 0.5 s)
-    assert harness.wait_for(lambda: _inputs_values(harness).get("deadline_ms") == expected_ms, timeout=3.0), \
+
+    def automatic():
+        v = _inputs_values(harness)
+        if "deadline_ms" not in v:
+            return False
+        want = min(12.0, max(5.0, 1.5 * float(v["arrival_spread_max_ms"])))
+        return abs(float(v["deadline_ms"]) - want) < 0.02
+    assert harness.wait_for(automatic, timeout=3.0), _inputs_values(harness)
+
+
+def test_a_fixed_deadline_stays_whatever_the_rate(harness):
+    start_right_leg(harness, diagnostics_period_s=0.2, deadline_s=0.012)
+    for k in range(120):
+        ori, _ = posture(k)
+        for seg in RIGHT_LEG_SEGMENTS:
+            harness.publish(seg, T0_NS + k * 5_000_000, ori[seg])
+        time.sleep(0.005)
+    time.sleep(0.6)
+    assert harness.wait_for(lambda: _inputs_values(harness).get("deadline_ms") == "12.0", timeout=3.0), \
         _inputs_values(harness)
+
+
+def test_the_automatic_deadline_covers_how_far_apart_an_instants_samples_arrive(harness):
+    # 200 Hz: one period is 5 ms. The foot's samples arrive 7.5 ms after the others of
+    # their instant (a slow process in its path): a 5 ms deadline would publish instants
+    # without the foot. The automatic one rises to 1.5 x that spread (11.25 ms) and falls
+    # back once the spread is 5 s old.
+    start_right_leg(harness, diagnostics_period_s=0.2)
+    n = 400
+    _stream_200_hz(harness, 0, n, foot_lag_ticks=3)
+    assert harness.wait_for(lambda: len(harness.joint_states) >= n, timeout=5.0), len(harness.joint_states)
+    got = harness.received()
+    ankle = list(got[0][1].name).index("ankle_dorsiflexion_r")
+    nan_share = sum(math.isnan(m.position[ankle]) for _, m in got) / len(got)
+    # A stall of this test's publishing thread can still split an instant.
+    assert nan_share < 0.02, f"{100 * nan_share:.1f} % of instants without the foot"
+    values = _inputs_values(harness)
+    assert float(values["arrival_spread_max_ms"]) >= 7.0, values
+    lagging_deadline_ms = float(values["deadline_ms"])
+    assert lagging_deadline_ms >= 10.5, values
+    _stream_200_hz(harness, n, n + 1100)   # 5.5 s, the foot on time
+    assert harness.wait_for(lambda: float(_inputs_values(harness).get("deadline_ms", "99")) < lagging_deadline_ms - 1.0,
+                            timeout=3.0), _inputs_values(harness)
 
 
 def test_every_segment_silent_is_an_error_on_every_joint_then_clears(harness):
