@@ -16,8 +16,8 @@ Pairing (depends only on stamps, so a replay pairs as the live run did):
   publisher, so the older one will not come), or the segment is known absent;
 * otherwise it is published one deadline (plus a 0.3 ms grace, see ``_on_deadline``)
   after its first sample arrived, with the joints of the missing segments NaN
-  (``deadline_s``; by default automatic: one sample period, or 1.5 x the largest arrival
-  spread of an instant in the last 5 s if longer, within 3-12 ms);
+  (``deadline_s``; by default automatic: 1.2 sample periods, or 1.5 x the largest arrival
+  spread of an instant in the last 5 s if longer, within 3-20 ms);
   a segment that missed a deadline is *absent* and no longer waited for until it
   sends again;
 * a sample for an instant already published is dropped and counted (lagging).
@@ -49,12 +49,14 @@ from joint_angles.pairing import PendingInstant, instant_for, suppress_uncertain
 # deadline_s 0 (automatic, the default): this many sample periods of the fastest segment
 # (from the stamps), or this many times the largest arrival spread of the last
 # _SPREAD_MEMORY_S if that is longer, within the floor (below it the executor's own
-# jitter makes NaN instants) and the ceiling (the fixed default of sessions before);
-# the ceiling until a period is measured.
-_AUTO_DEADLINE_PERIODS = 1.0
+# jitter makes NaN instants) and the ceiling (a host that delivers an instant's samples
+# further apart than that is overloaded: its instants go NaN, and diagnostics say why);
+# the initial value until a period is measured (the fixed default of sessions before).
+_AUTO_DEADLINE_PERIODS = 1.2
 _AUTO_DEADLINE_SPREADS = 1.5
 _AUTO_DEADLINE_MIN_S = 0.003
-_AUTO_DEADLINE_MAX_S = 0.012
+_AUTO_DEADLINE_MAX_S = 0.020
+_AUTO_DEADLINE_INITIAL_S = 0.012
 _SPREAD_MEMORY_S = 5.0
 _RECENT_INSTANTS = 16   # published instants remembered, to tell how late a late sample was
 _TIMING_UPDATE_S = 0.5  # how often the deadline and the all-silent watch follow the measured period
@@ -121,10 +123,10 @@ class JointAngleNode(Node):
             self, "deadline_s", 0.0,
             "Wall time (s) an instant waits for a silent segment before it is published with that "
             "segment's joints NaN (0.3 ms later, the time to take queued samples). 0: automatic, "
-            "one sample period (from the stamps) or 1.5 x the largest spread between an instant's first "
-            "and last sample arriving in the last 5 s if longer, within 3-12 ms (12 ms until measured).",
+            "1.2 sample periods (from the stamps) or 1.5 x the largest spread between an instant's first "
+            "and last sample arriving in the last 5 s if longer, within 3-20 ms (12 ms until measured).",
             min_value=0.0, max_value=1.0)
-        self._deadline_s = self._deadline_param or _AUTO_DEADLINE_MAX_S
+        self._deadline_s = self._deadline_param or _AUTO_DEADLINE_INITIAL_S
         # Arrival spread (s) of the instants: the largest per _TIMING_UPDATE_S, the last
         # _SPREAD_MEMORY_S of them; late samples count with how late they came.
         self._spread_now = 0.0
@@ -237,11 +239,11 @@ class JointAngleNode(Node):
         return max(self._spread_now, max(self._spreads, default=0.0))
 
     def _auto_deadline_s(self) -> float:
-        """The automatic deadline (s): see ``_AUTO_DEADLINE_*``; the ceiling while no
+        """The automatic deadline (s): see ``_AUTO_DEADLINE_*``; the initial value while no
         period is known."""
         period_s = self._stream_period_s()
         if period_s is None:
-            return _AUTO_DEADLINE_MAX_S
+            return _AUTO_DEADLINE_INITIAL_S
         wanted = max(_AUTO_DEADLINE_PERIODS * period_s, _AUTO_DEADLINE_SPREADS * self._recent_spread_s())
         return min(_AUTO_DEADLINE_MAX_S, max(_AUTO_DEADLINE_MIN_S, wanted))
 

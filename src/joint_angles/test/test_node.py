@@ -146,7 +146,7 @@ def _stream_200_hz(harness, k0, k1, foot_lag_ticks=0):
 
 
 def test_the_deadline_in_use_at_200_hz(harness):
-    # Automatic by default: one period of 200 Hz stamps (5 ms), unless the samples of an
+    # Automatic by default: 1.2 periods of 200 Hz stamps (6 ms), unless the samples of an
     # instant arrived further apart (1.5 x their spread, which the status reports).
     start_right_leg(harness, diagnostics_period_s=0.2)
     for k in range(120):
@@ -160,7 +160,7 @@ def test_the_deadline_in_use_at_200_hz(harness):
         v = _inputs_values(harness)
         if "deadline_ms" not in v:
             return False
-        want = min(12.0, max(5.0, 1.5 * float(v["arrival_spread_max_ms"])))
+        want = min(20.0, max(6.0, 1.5 * float(v["arrival_spread_max_ms"])))
         return abs(float(v["deadline_ms"]) - want) < 0.02
     assert harness.wait_for(automatic, timeout=3.0), _inputs_values(harness)
 
@@ -178,8 +178,8 @@ def test_a_fixed_deadline_stays_whatever_the_rate(harness):
 
 
 def test_the_automatic_deadline_covers_how_far_apart_an_instants_samples_arrive(harness):
-    # 200 Hz: one period is 5 ms. The foot's samples arrive 7.5 ms after the others of
-    # their instant (a slow process in its path): a 5 ms deadline would publish instants
+    # 200 Hz: 1.2 periods are 6 ms. The foot's samples arrive 7.5 ms after the others of
+    # their instant (a slow process in its path): a 6 ms deadline would publish instants
     # without the foot. The automatic one rises to 1.5 x that spread (11.25 ms) and falls
     # back once the spread is 5 s old.
     start_right_leg(harness, diagnostics_period_s=0.2)
