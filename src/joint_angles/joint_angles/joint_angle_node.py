@@ -131,7 +131,7 @@ class JointAngleNode(Node):
         # _SPREAD_MEMORY_S of them; late samples count with how late they came.
         self._spread_now = 0.0
         self._spreads = deque(maxlen=int(round(_SPREAD_MEMORY_S / _TIMING_UPDATE_S)))
-        self._recent = deque(maxlen=_RECENT_INSTANTS)   # (key_ns, first_wall) of published instants
+        self._recent = deque(maxlen=_RECENT_INSTANTS)   # the last published _Instant objects
         sigma_deg = declare(self, "orientation_sigma_deg", 1.0,
                             "1-sigma inclination error (deg) of an input orientation whose "
                             "orientation_covariance is unknown (-1), for the published uncertainty.",
@@ -374,9 +374,9 @@ class JointAngleNode(Node):
     def _note_late_arrival(self, t_ns: int, now: float) -> None:
         """A sample for an instant already published: how long after that instant's first
         sample it came counts as an arrival spread (it was published without it)."""
-        for key_ns, first_wall in reversed(self._recent):
-            if abs(t_ns - key_ns) <= self._tol_ns:
-                self._note_spread(now - first_wall)
+        for inst in reversed(self._recent):
+            if abs(t_ns - inst.key_ns) <= self._tol_ns:
+                self._note_spread(now - inst.first_wall)
                 return
 
     def _arm_timer(self, now: float) -> None:
@@ -466,7 +466,7 @@ class JointAngleNode(Node):
         sample = self._estimator.update_wxyz(stamp_ns * 1e-9, inst.samples, inst.sigmas)
         if self._last_published_ns is None or inst.key_ns > self._last_published_ns:
             self._last_published_ns = inst.key_ns
-        self._recent.append((inst.key_ns, inst.first_wall))
+        self._recent.append(inst)
         if len(inst.samples) < self._n_segments:
             self._incomplete += 1
         else:

@@ -149,11 +149,7 @@ def test_the_deadline_in_use_at_200_hz(harness):
     # Automatic by default: 1.2 periods of 200 Hz stamps (6 ms), unless the samples of an
     # instant arrived further apart (1.5 x their spread, which the status reports).
     start_right_leg(harness, diagnostics_period_s=0.2)
-    for k in range(120):
-        ori, _ = posture(k)
-        for seg in RIGHT_LEG_SEGMENTS:
-            harness.publish(seg, T0_NS + k * 5_000_000, ori[seg])
-        time.sleep(0.005)
+    _stream_200_hz(harness, 0, 120)
     time.sleep(0.6)   # past a timing update (every 0.5 s)
 
     def automatic():
@@ -167,11 +163,7 @@ def test_the_deadline_in_use_at_200_hz(harness):
 
 def test_a_fixed_deadline_stays_whatever_the_rate(harness):
     start_right_leg(harness, diagnostics_period_s=0.2, deadline_s=0.012)
-    for k in range(120):
-        ori, _ = posture(k)
-        for seg in RIGHT_LEG_SEGMENTS:
-            harness.publish(seg, T0_NS + k * 5_000_000, ori[seg])
-        time.sleep(0.005)
+    _stream_200_hz(harness, 0, 120)
     time.sleep(0.6)
     assert harness.wait_for(lambda: _inputs_values(harness).get("deadline_ms") == "12.0", timeout=3.0), \
         _inputs_values(harness)
