@@ -287,6 +287,16 @@ class JointAngleNode(Node):
         self._silence_timer.cancel()
         if self._pending or self._all_silent:
             return   # a pending instant has its own deadline
+        # An executor may run an expiry it queued before a later publish reset the timer
+        # (the EventsExecutor does), and a late sample resets nothing: all silent only if
+        # no sample came for the whole time, else look again when it will have.
+        now = time.monotonic()
+        last = max((st.last_wall for st in self._state.values() if st.last_wall is not None), default=None)
+        if last is not None and now - last < self._silence_s - 1e-4:
+            self._silence_timer.timer_period_ns = max(int((self._silence_s - (now - last)) * 1e9), 1000)
+            self._silence_timer.reset()
+            return   # an early expiry after a publish's reset just looks again
+        self._silence_timer.timer_period_ns = int(self._silence_s * 1e9)
         self._all_silent = True
         newest = max((st.newest_ns for st in self._state.values()), default=0)
         for st in self._state.values():

@@ -272,11 +272,11 @@ def test_missing_sensor_across_processes_goes_nan_promptly_and_recovers(harness)
         # (its first sample may miss an instant that no longer waited for it).
         if k != resume_k:
             assert math.isnan(msg.position[ankle]) == foot_missing, k
-        assert all(math.isfinite(p) for j, p in enumerate(msg.position) if j != ankle)
+        assert all(math.isfinite(p) for j, p in enumerate(msg.position) if j != ankle), (k, list(msg.position))
     # The first instant without the foot: published after the deadline, not later.
     t_first_nan = got[stop_k][0] - sent_wall[T0_NS + stop_k * PERIOD_NS]
     # 30 ms deadline (long enough that a loaded 2-core test machine does not miss real
-    # samples) + up to two check periods: 45 ms; plus scheduling slack.
+    # samples) + the 0.3 ms grace; plus scheduling slack.
     assert t_first_nan < 0.100, f"NaN took {t_first_nan * 1e3:.1f} ms"
     # While it is absent the others are not held back by a deadline per instant: the foot
     # missed one deadline, not one per instant (a count, robust to the machine's load).
