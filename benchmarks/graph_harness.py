@@ -107,7 +107,8 @@ def make_logged_rig_class():
         def _sample_frames(self, seg, k_src, seq, injected):
             out = super()._sample_frames(seg, k_src, seq, injected)
             k = self.sample_index
-            if k < len(self.delivered) and time.monotonic() >= self._bus_down_until:
+            # Built just before their SYNC time: judged at the time they will be sent.
+            if k < len(self.delivered) and self.send_time_monotonic >= self._bus_down_until:
                 aid, gid = self._ids[seg]
                 has_a = has_g = False
                 for cid, payload in out:

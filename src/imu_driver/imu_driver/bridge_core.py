@@ -397,7 +397,58 @@ class Sample:
 
 COUNTER_NAMES = ("frames", "samples", "dropped_samples", "duplicates", "out_of_order", "malformed_frames",
                  "unknown_ids", "orphan_accel", "orphan_gyro", "saturated_samples", "waiting_for_config",
-                 "sync_frames", "heartbeats", "rig_restarts", "other_board_frames")
+                 "sync_frames", "heartbeats", "rig_restarts", "other_board_frames",
+                 "missed_sync_window", "after_sync_window")
+
+
+class _RecentMax:
+    """The largest value noted over the last ``memory_s`` (s, host clock), in 1 s buckets."""
+    __slots__ = ("now", "bucket_end", "past", "memory")
+
+    def __init__(self, memory_s: float):
+        self.now, self.bucket_end, self.past, self.memory = 0.0, None, [], int(memory_s)
+
+    def note(self, value: float, t_s: float) -> None:
+        if self.bucket_end is None or t_s >= self.bucket_end:
+            if self.bucket_end is not None:
+                self.past.append(self.now)
+                del self.past[:-self.memory]
+            self.now, self.bucket_end = 0.0, t_s + 1.0
+        if value > self.now:
+            self.now = value
+
+    def max(self) -> float:
+        return max(self.now, max(self.past, default=0.0))
+
+
+class MissedSample:
+    """A sample the board owed for a SYNC and did not complete within the SYNC window:
+    ``index`` (SYNC counter) and ``stamp_s`` (s, host clock), the stamp it would have had."""
+    __slots__ = ("index", "stamp_s")
+
+    def __init__(self, index: int, stamp_s: float):
+        self.index = index
+        self.stamp_s = stamp_s
+
+    def __repr__(self):
+        return f"MissedSample(index={self.index}, stamp_s={self.stamp_s:.6f})"
+
+
+# Automatic SYNC window (``sync_window_s`` 0): the time after a SYNC arrived by which the
+# board's sample must be complete. Twice the longest SYNC -> sample delay of the last few
+# seconds plus a margin (the frames wait for bus arbitration behind the other boards', a
+# fixed order on a real bus), at least half a sample period (a simulated rig on a loaded
+# host sends a burst late; a real board's frames come within ~2 ms at 1 Mbit/s), at most
+# two periods (a board further behind than that is missing however busy the bus).
+# A SYNC that does not come is not a miss here: the SYNC master's timing is not the
+# boards' (a simulated one is a Python thread, late by several ms on a loaded host), and
+# with every board stopped the joint-angle node's all-silent watch reports it.
+_WINDOW_DELAY_FACTOR = 2.0
+_WINDOW_MARGIN_S = 0.0005
+_WINDOW_MIN_PERIODS = 0.5
+_WINDOW_MAX_PERIODS = 2.0
+_WINDOW_MEMORY_S = 5.0        # the delays of this long ago still count
+_OWED_MAX = 8                 # SYNCs a silent board can owe at once (older ones are dropped)
 
 _SAT_HI, _SAT_LO = 32767, -32768
 _RECENT = 256
@@ -412,12 +463,22 @@ class BoardStream:
     dropped sample. Until the board's CONFIG or STATUS frame told the ranges, samples
     are not published (``waiting_for_config``): scaling with guessed ranges would give
     values that look valid and are not.
+
+    SYNC window: once the board streams, each SYNC makes it owe that sample within
+    :meth:`sync_window_s` of the SYNC's receive time. :meth:`missed` returns those it
+    did not complete in time (or skipped: a later one came first), for consumers to
+    stop waiting for them; only the first of a run of misses, until the board sends
+    again. A sample that completes after its window is still returned, and counted
+    (``after_sync_window``). ``sync_window_s`` (s): 0 = automatic (see ``_WINDOW_*``).
     """
 
     def __init__(self, board_id: int, expected_rate_hz: float = 100.0, calibration=None, clock=None,
-                 compensate_filter_delay: bool = True, sync_clock=None):
+                 compensate_filter_delay: bool = True, sync_clock=None, sync_window_s: float = 0.0):
         codec.check_board_id(board_id)
+        if not (sync_window_s >= 0.0 and math.isfinite(sync_window_s)):
+            raise ValueError(f"sync_window_s must be >= 0 and finite, got {sync_window_s!r}")
         self.board_id = board_id
+        self.fixed_sync_window_s = sync_window_s
         # The DLPF delays the measured signal (datasheet: 4.8 ms at DLPF_CFG 3); stamping
         # sample k at SYNC time minus that delay makes the stamp the time the motion happened.
         self.compensate_filter_delay = compensate_filter_delay
@@ -448,6 +509,15 @@ class BoardStream:
         self._sync_index = None
         self._scale = None
         self._drift_reported = False
+        # SYNC window: index -> (its SYNC's receive time, due; host s), the misses ready for
+        # missed(), whether a miss is reported (the board completed a sample since the last
+        # one), the indices reported missed lately, and the largest recent delays of a
+        # sample after its SYNC.
+        self._owed: dict = {}
+        self._missed: list = []
+        self._report_misses = True
+        self._reported_missed: set = set()
+        self._sample_delay = _RecentMax(_WINDOW_MEMORY_S)
 
     @property
     def sync_heard(self) -> bool:
@@ -522,7 +592,7 @@ class BoardStream:
         if kind == codec.KIND_ACCEL:
             return self._on_accel(frame, rx_time_s)
         if kind == codec.KIND_GYRO:
-            return self._on_gyro(frame)
+            return self._on_gyro(frame, rx_time_s)
         if kind == codec.KIND_CONFIG:
             _, _, _ver, a_rng, g_rng, rate, dlpf, _flags = frame
             self._set_ranges(a_rng, g_rng, rate, dlpf, "config")
@@ -558,6 +628,8 @@ class BoardStream:
                 self._pending_accel.clear()
                 self._last_index = None
                 self._recent.clear()
+                self._owed.clear()
+                self._reported_missed.clear()
                 self._sync_clock.restart(counter30)
                 self._sync_index = None
                 index = counter30
@@ -566,6 +638,12 @@ class BoardStream:
                 return None
         self._sync_index = max(index, self._sync_index or index)
         self._sync_clock.observe(index, rx_time_s)
+        if self._last_index is not None and self._scale is not None and index > self._last_index \
+                and index not in self._owed:
+            # Streaming: the board owes this sample within the window.
+            self._owed[index] = (rx_time_s, rx_time_s + self.sync_window_s())
+            while len(self._owed) > _OWED_MAX:
+                del self._owed[min(self._owed)]
         problem = self._sync_clock.drift_problem()
         if bool(problem) != self._drift_reported:
             self._drift_reported = bool(problem)
@@ -594,7 +672,7 @@ class BoardStream:
                 c["orphan_accel"] += 1
         return None
 
-    def _on_gyro(self, frame):
+    def _on_gyro(self, frame, rx_time_s=math.nan):
         c = self.counters
         index = self._index_of(frame[2])
         if self._seen(index):
@@ -619,7 +697,60 @@ class BoardStream:
         if len(self._recent) > _RECENT:
             self._recent = {k for k in self._recent if k > index - _RECENT // 2}
         c["samples"] += 1
+        self._sample_completed(index, rx_time_s)
         return self._convert(index, accel, gyro, accel_rx_s)
+
+    # --- SYNC window -------------------------------------------------------------------------
+    def sync_window_s(self) -> float:
+        """The SYNC window in use (s): the fixed ``sync_window_s``, or automatic
+        (``_WINDOW_*``, from how long after their SYNC samples completed lately)."""
+        if self.fixed_sync_window_s:
+            return self.fixed_sync_window_s
+        period = self._sync_clock.nominal_period_s
+        wanted = _WINDOW_DELAY_FACTOR * self._sample_delay.max() + _WINDOW_MARGIN_S
+        return min(_WINDOW_MAX_PERIODS * period, max(_WINDOW_MIN_PERIODS * period, wanted))
+
+    def _sample_completed(self, index: int, rx_time_s: float) -> None:
+        owed = self._owed.pop(index, None)
+        if owed is not None and math.isfinite(rx_time_s):
+            sync_rx, due = owed
+            self._sample_delay.note(rx_time_s - sync_rx, rx_time_s)
+            if rx_time_s > due:
+                self.counters["after_sync_window"] += 1
+        elif index in self._reported_missed:
+            self.counters["after_sync_window"] += 1   # reported missed, came after all
+            self._reported_missed.discard(index)
+        for k in [k for k in self._owed if k < index]:
+            # A later sample came first: this one will not (out-of-order ones are dropped).
+            del self._owed[k]
+            self._miss(k)
+        self._report_misses = True
+
+    def _miss(self, index: int) -> None:
+        if not self._report_misses:
+            return
+        self._report_misses = False     # the first miss of a run: consumers then stop waiting
+        self.counters["missed_sync_window"] += 1
+        self._reported_missed.add(index)
+        if len(self._reported_missed) > _RECENT:
+            self._reported_missed = {k for k in self._reported_missed if k > index - _RECENT // 2}
+        self._missed.append(MissedSample(index, self.clock.stamp(index) - self.filter_delay_s))
+
+    def next_window_end_s(self):
+        """The earliest end of a SYNC window still open (s, host clock), or None."""
+        return min((due for _, due in self._owed.values()), default=None)
+
+    def missed(self, now_s: float) -> list:
+        """The :class:`MissedSample` s to report by ``now_s`` (s, host clock): every frame
+        received before ``now_s`` must have been handled (call it with a frame's receive
+        time after handling it, or with the time a receive found the queue empty)."""
+        for k in [k for k, (_, due) in self._owed.items() if due <= now_s]:
+            del self._owed[k]
+            self._miss(k)
+        if not self._missed:
+            return []
+        out, self._missed = self._missed, []
+        return out
 
     def _convert(self, index, accel_counts, gyro_counts, first_rx_s=math.nan):
         sa, sg, var_a, var_g, sat_var_a, sat_var_g = self._scale

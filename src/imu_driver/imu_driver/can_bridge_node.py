@@ -26,20 +26,21 @@ import can
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import Imu
-from std_msgs.msg import String
+from std_msgs.msg import Header, String
 
 from imu_driver import canbus, contract, latency_trace
 from imu_driver.bridge_core import COUNTER_NAMES, BoardStream, release_shared_clock, shared_clock
 from imu_driver.firmware import marcha_codec as codec
 from imu_driver.recording_watch import DEFAULT_RECORDER_NODES, OFF, WARN, RecordingWatch, node_fqn
 from imu_driver.imu_cdr import encode_imu
-from imu_driver.ros_common import (IMU_QOS, RECORDING_HEARTBEAT_QOS, DiagnosticsPublisher, ParameterError,
+from imu_driver.ros_common import (IMU_QOS, MISSED_SAMPLE_QOS, RECORDING_HEARTBEAT_QOS, DiagnosticsPublisher,
+                                   ParameterError,
                                    SerializedPublisher, WarningThrottle, declare, refuse_read_only_changes, run_node)
 from imu_driver.sensor_calibration import CalibrationFileError, load_sensor_calibration
 
 # Counters whose increase within one diagnostics period makes the status WARN.
 _WARN_COUNTERS = ("dropped_samples", "duplicates", "out_of_order", "malformed_frames", "unknown_ids",
-                  "orphan_accel", "orphan_gyro", "saturated_samples")
+                  "orphan_accel", "orphan_gyro", "saturated_samples", "after_sync_window")
 # A frame timestamp is host epoch time if it is at most this much older than now (a
 # backlog in the receive queue is fine: then it is better than the read time) and not
 # in the future; adapters' hardware clocks (seconds since power-up) are far outside.
@@ -107,6 +108,12 @@ class CanBridgeNode(Node):
                                "Bridges composed in one process on the same interface and channel read the bus "
                                "with one receive thread, each taking its board's frames and SYNC (one wake-up "
                                "per frame instead of one per bridge).", read_only=True)
+        sync_window = declare(
+            self, "sync_window_s", 0.0,
+            "Time after a SYNC (s) by which the board's sample must be complete, else it is reported "
+            "missed on imu/missed (the first of a run of misses) so the joint angles stop waiting for it. "
+            "0: automatic, 2 x the longest SYNC-to-sample delay of the last 5 s + 0.5 ms, within 0.5-2 "
+            "sample periods.", read_only=True, min_value=0.0, max_value=1.0)
         self.sample_timeout_s = declare(self, "sample_timeout_s", 0.25,
                                         "ERROR when no sample arrived for this long (board silent, SYNC master "
                                         "down, sensor failed), s.", min_value=0.02, max_value=10.0)
@@ -135,7 +142,7 @@ class CanBridgeNode(Node):
             raise ParameterError(f"parameter 'recorder_nodes': {exc}") from None
         refuse_read_only_changes(self, ("board_id", "segment", "interface", "channel", "bitrate",
                                         "sensor_calibration_file", "timestamp_source", "compensate_filter_delay", "diagnostics_period_s",
-                                        "share_sync_clock", "share_bus_reader", "fault_check_period_s",
+                                        "share_sync_clock", "share_bus_reader", "fault_check_period_s", "sync_window_s",
                                         "reopen_backoff_min_s", "reopen_backoff_max_s", "recorder_nodes",
                                         "require_recording"))
 
@@ -151,7 +158,8 @@ class CanBridgeNode(Node):
         self._clock_key = (self.interface, self.channel)
         self._sync_clock = shared_clock(self._clock_key, 1.0 / self.expected_rate_hz) if share_clock else None
         self.stream = BoardStream(self.board_id, self.expected_rate_hz, calibration,
-                                  compensate_filter_delay=compensate, sync_clock=self._sync_clock)
+                                  compensate_filter_delay=compensate, sync_clock=self._sync_clock,
+                                  sync_window_s=sync_window)
         self.frame_id = contract.imu_frame(self.segment)
         self._lock = threading.Lock()
         self._bus_state = "opening"
@@ -190,20 +198,26 @@ class CanBridgeNode(Node):
                 String, contract.TOPIC_RECORDING, self._on_heartbeat, RECORDING_HEARTBEAT_QOS,
                 event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_heartbeat_liveliness))
         self._frame_id_bytes = self.frame_id.encode()
+        self.missed_pub = self.create_publisher(Header, contract.TOPIC_IMU_MISSED, MISSED_SAMPLE_QOS)
         self._latency_trace = latency_trace.from_environment("bridge_in", self.get_fully_qualified_name())
+        self._missed_trace = latency_trace.from_environment("missed_out", self.get_fully_qualified_name())
         self.diagnostics = DiagnosticsPublisher(self, hardware_id=f"marcha board {self.board_id}",
                                                 period_s=self.diagnostics_period_s)
         self.diagnostics.add_task(f"{self.segment} imu", self._diagnose)
         self.create_timer(self.fault_check_period_s, self._watch_faults)
         self._stop = threading.Event()
         # The receive thread (never the executor): one per bus for the bridges of this process.
+        self._reader = None
         self._reader = canbus.attach_reader(self.interface, self.channel, self.bitrate, self.reopen_min_s,
                                             self.reopen_max_s, self._filters(), self._on_frame,
-                                            self._on_bus_state, self._on_reader_error, shared=share_reader)
+                                            self._on_bus_state, self._on_reader_error, shared=share_reader,
+                                            on_idle=self._on_reader_idle)
         self.get_logger().info(
             f"board {self.board_id} -> {self.get_namespace().rstrip('/')}/{contract.TOPIC_IMU_RAW} "
             f"(frame {self.frame_id}) on {self.interface}:{self.channel} @ {self.bitrate} bit/s; expected "
-            f"{self.expected_rate_hz:g} Hz; DLPF delay compensation {'on' if compensate else 'off'}; SYNC clock "
+            f"{self.expected_rate_hz:g} Hz; SYNC window "
+            f"{f'{sync_window * 1e3:.1f} ms' if sync_window else 'automatic'}; "
+            f"DLPF delay compensation {'on' if compensate else 'off'}; SYNC clock "
             f"{'shared by the bridges of this process on this bus' if share_clock else 'own'}; calibration: "
             f"{calibration.source if calibration else 'none (nominal scale, datasheet tolerances in covariance)'}; "
             f"recording watch: {', '.join(self._recording.recorder_nodes) or 'off'}"
@@ -262,11 +276,20 @@ class CanBridgeNode(Node):
             with self._lock:
                 self.stream.counters["malformed_frames"] += 1
             return
+        rx = self._rx_time(msg)
         with self._lock:
-            sample = self.stream.handle(msg.arbitration_id, msg.data, self._rx_time(msg))
+            sample = self.stream.handle(msg.arbitration_id, msg.data, rx)
             events, self.stream.events = self.stream.events, []
+            # Every frame before this one was handled: SYNC windows closed by now are misses.
+            missed = self.stream.missed(rx)
+            window_end = self.stream.next_window_end_s()
         for kind, text in events:
             self._warn.warning(kind, text)
+        if missed:
+            self._publish_missed(missed)
+        reader = self._reader
+        if window_end is not None and reader is not None:
+            reader.wake_by(window_end)
         if sample is None:
             return
         # Plain floats straight into CDR (imu_cdr.encode_imu): building an Imu message cost
@@ -288,6 +311,31 @@ class CanBridgeNode(Node):
         except Exception as exc:  # noqa: BLE001 - context shutting down while the thread runs
             if not self._stop.is_set() and self.context.ok():
                 self._warn.warning("publish", f"publish failed: {exc}")
+
+    def _on_reader_idle(self, now_s):
+        """The reader's thread, its queue empty at ``now_s``: report the samples whose SYNC
+        window closed; returns when the next one closes."""
+        with self._lock:
+            missed = self.stream.missed(now_s)
+            window_end = self.stream.next_window_end_s()
+        if missed:
+            self._publish_missed(missed)
+        return window_end
+
+    def _publish_missed(self, missed):
+        for m in missed:
+            self._warn.warning("missed", f"board {self.board_id}: no sample within the SYNC window of "
+                                         f"{self.stream.sync_window_s() * 1e3:.1f} ms of SYNC {m.index}")
+            ns = int(round(m.stamp_s * 1e9))
+            header = Header(frame_id=self.frame_id)
+            header.stamp.sec, header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+            if self._missed_trace is not None:
+                self._missed_trace.point(ns, time.time())
+            try:
+                self.missed_pub.publish(header)
+            except Exception as exc:  # noqa: BLE001 - context shutting down while the thread runs
+                if not self._stop.is_set() and self.context.ok():
+                    self._warn.warning("publish", f"publish failed: {exc}")
 
     # --- recording watch (executor thread) ---------------------------------------------------
     def _on_matched(self, status):
@@ -387,6 +435,7 @@ class CanBridgeNode(Node):
                           f"SYNC, shared by {self._sync_clock.users} bridges" if self._sync_clock else "SYNC, own"),
                 "filter_delay_compensation_ms": f"{st.filter_delay_s * 1e3:.2f}",
                 "clock_drift_ppm": f"{st.clock.drift_ppm:+.0f}",
+                "sync_window_ms": f"{st.sync_window_s() * 1e3:.2f}",
             }
             hb = st.last_heartbeat_s
             drift_problem = st.clock.drift_problem()
@@ -462,8 +511,9 @@ class CanBridgeNode(Node):
         if self._sync_clock is not None:
             release_shared_clock(self._clock_key, self._sync_clock)
             self._sync_clock = None
-        if self._latency_trace is not None:
-            self._latency_trace.close()
+        for trace in (self._latency_trace, self._missed_trace):
+            if trace is not None:
+                trace.close()
         return super().destroy_node()
 
 

@@ -105,6 +105,11 @@ class BusReader:
     callbacks run on the reader's thread: ``on_frame(msg)`` and ``on_state(state,
     reason)`` with state ``"up"`` or ``"down"``; an exception in one listener is
     passed to ``on_error(exc)`` and does not stop the others.
+
+    Timed checks (a SYNC window closing): a listener's ``on_frame`` calls
+    :meth:`wake_by` with a host time (s, ``time.time()``); once that has passed and a
+    receive found the queue empty, every listener's ``on_idle(now)`` runs (every frame
+    received before ``now`` was handled) and returns the next time it wants, or None.
     """
 
     def __init__(self, interface: str, channel: str, bitrate: int, backoff_min_s: float,
@@ -116,6 +121,7 @@ class BusReader:
         self._bus = None
         self._state = "opening"
         self._filters_changed = False
+        self._wake_at = None            # reader thread only (wake_by is called from on_frame)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name or f"can_reader_{channel}", daemon=True)
         self._started = False
@@ -128,9 +134,9 @@ class BusReader:
             filters.extend(flt)
         return filters
 
-    def attach(self, filters, on_frame, on_state, on_error) -> None:
+    def attach(self, filters, on_frame, on_state, on_error, on_idle=None) -> None:
         with self._lock:
-            self._listeners = self._listeners + [(filters, on_frame, on_state, on_error)]
+            self._listeners = self._listeners + [(filters, on_frame, on_state, on_error, on_idle)]
             self._filters_changed = True
             up = self._state == "up"
             if not self._started:
@@ -146,6 +152,26 @@ class BusReader:
             self._filters_changed = True
             return len(self._listeners)
 
+    def wake_by(self, when_s: float) -> None:
+        """Run the listeners' ``on_idle`` once host time ``when_s`` (s) has passed and the
+        queue is empty. Only from a listener callback (the reader's thread)."""
+        if self._wake_at is None or when_s < self._wake_at:
+            self._wake_at = when_s
+
+    def _run_idle(self) -> None:
+        now = time.time()
+        self._wake_at = None
+        for _, _, _, on_error, on_idle in self._listeners:
+            if on_idle is None:
+                continue
+            try:
+                when = on_idle(now)
+            except Exception as exc:  # noqa: BLE001 - one listener's bug must not stop the bus
+                on_error(exc)
+                continue
+            if when is not None:
+                self.wake_by(when)
+
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop the thread and close the bus."""
         self._stop.set()
@@ -156,7 +182,7 @@ class BusReader:
         with self._lock:
             self._state = state
             listeners = self._listeners
-        for _, _, on_state, on_error in listeners:
+        for _, _, on_state, on_error, _ in listeners:
             try:
                 on_state(state, reason)
             except Exception as exc:  # noqa: BLE001 - one listener's bug must not stop the bus
@@ -184,8 +210,11 @@ class BusReader:
                     filters = self._union_filters()
                     self._filters_changed = False
                 bus.set_filters(filters)
+            timeout = 0.1
+            if self._wake_at is not None:
+                timeout = min(timeout, max(0.0, self._wake_at - time.time()))
             try:
-                msg = bus.recv(timeout=0.1)
+                msg = bus.recv(timeout=timeout)
             except (can.CanError, OSError, ValueError) as exc:
                 self._notify_state("down", f"receive failed: {exc}")
                 try:
@@ -197,9 +226,11 @@ class BusReader:
                 backoff = min(backoff * 2, self.backoff_max_s)
                 continue
             if msg is None:
+                if self._wake_at is not None and time.time() >= self._wake_at:
+                    self._run_idle()
                 continue
             can_id, ext = msg.arbitration_id, msg.is_extended_id
-            for filters, on_frame, _, on_error in self._listeners:
+            for filters, on_frame, _, on_error, _ in self._listeners:
                 if msg.is_error_frame or filters_match(filters, can_id, ext):
                     try:
                         on_frame(msg)
@@ -213,7 +244,7 @@ _readers: dict = {}   # (interface, channel) -> BusReader
 
 
 def attach_reader(interface: str, channel: str, bitrate: int, backoff_min_s: float, backoff_max_s: float,
-                  filters, on_frame, on_state, on_error, shared: bool = True) -> BusReader:
+                  filters, on_frame, on_state, on_error, shared: bool = True, on_idle=None) -> BusReader:
     """Attach a listener to the process's :class:`BusReader` for (interface, channel),
     created by the first caller (whose bitrate and back-off it keeps), or, with
     ``shared=False``, to a reader of its own. Release it with :func:`release_reader`."""
@@ -224,7 +255,7 @@ def attach_reader(interface: str, channel: str, bitrate: int, backoff_min_s: flo
                                name=f"can_reader_{channel}")
             if shared:
                 _readers[(interface, channel)] = reader
-        reader.attach(filters, on_frame, on_state, on_error)
+        reader.attach(filters, on_frame, on_state, on_error, on_idle)
         return reader
 
 

@@ -44,6 +44,10 @@ SIDES = ("r", "l")
 # Topics (relative; each segment's nodes run in namespace /<segment>).
 TOPIC_IMU_RAW = "imu/data_raw"
 TOPIC_IMU = "imu/data"
+# std_msgs/Header per sample the board owed for a SYNC and did not send within the SYNC
+# window (stamp = the stamp that sample would have had): the joint-angle node stops waiting
+# for it at once instead of at its deadline. Only the first of a run of misses.
+TOPIC_IMU_MISSED = "imu/missed"
 TOPIC_CALIBRATION = "calibration"
 TOPIC_JOINT_ANGLES = "joint_angles"
 TOPIC_DIAGNOSTICS = "/diagnostics"

@@ -12,7 +12,9 @@ None`` test per sample.
 Kinds: ``bridge_in`` (stamp of the published sample, receive time of its first data frame),
 ``joint_angles_out`` (stamp of the published instant, time its publish returned) and
 ``instant_spread`` (stamp of an instant every segment delivered, wall time from its first
-sample's arrival at the joint-angle node to its last's: what a deadline has to cover).
+sample's arrival at the joint-angle node to its last's: what a deadline has to cover),
+``missed_out`` (a bridge's missed-sample report: its stamp, the time it was published) and
+``missed_in`` (the same report's arrival at the joint-angle node).
 :func:`load` reads a directory back. No rclpy here: the benchmark reads the files with
 numpy alone.
 """
@@ -27,7 +29,7 @@ import threading
 import numpy as np
 
 ENV = "MARCHA_LATENCY_TRACE"
-KINDS = ("bridge_in", "joint_angles_out", "instant_spread")
+KINDS = ("bridge_in", "joint_angles_out", "instant_spread", "missed_out", "missed_in")
 
 
 class LatencyTrace:

@@ -33,6 +33,10 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 
 IMU_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+# Missed-sample reports (contract.TOPIC_IMU_MISSED): rare, and one lost only costs its
+# consumer a deadline; reliable so that it is not lost to a burst.
+MISSED_SAMPLE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                               reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 CALIBRATION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -385,11 +389,15 @@ class DiagnosticsPublisher:
     def add_task(self, name: str, fn) -> None:
         self._tasks.append((name, fn))
 
-    def publish(self) -> None:
+    def publish(self, only=None) -> None:
+        """Publish every task's status, or only those named in ``only`` (a change told at
+        once: a few statuses cost a tenth of the whole array)."""
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
         arr = DiagnosticArray()
         arr.header.stamp = self._node.get_clock().now().to_msg()
         for name, fn in self._tasks:
+            if only is not None and name not in only:
+                continue
             level, message, values = fn()
             st = DiagnosticStatus()
             st.level = bytes([int(level)])

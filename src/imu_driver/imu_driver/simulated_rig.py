@@ -182,6 +182,7 @@ class SimulatedRig:
         self._held: list = []              # frames held back by 'swap'
         self.t0_s = None
         self.sample_index = 0
+        self.send_time_monotonic = 0.0    # when the frames being built will be sent (monotonic s)
         self.frames_sent = 0
         self.send_errors = 0
         self.late_deadlines = 0
@@ -343,12 +344,11 @@ class SimulatedRig:
                 deadline = self.t0_s + k * self.period_s
                 if self.jitter_s:
                     deadline += self._rng.uniform(0.0, self.jitter_s)
-                delay = deadline - time.time()
-                if delay > 0 and self._stop.wait(delay):
-                    break                               # stopped: do not send this sample early
-                if delay < -self.period_s:
-                    self.late_deadlines += 1
-                now = time.monotonic()
+                # This sample's frames are built before its SYNC time and sent right after
+                # the SYNC: real boards' frames follow SYNC by a time their firmware and the
+                # bus set, not by how long this thread waits for the GIL while building them.
+                now = time.monotonic() + max(deadline - time.time(), 0.0)
+                self.send_time_monotonic = now     # when the frames being built will be sent
                 counter = (self.counter_start + k) & codec.SYNC_COUNTER_MASK
                 with self._lock:
                     silent = {s for s, until in self._silent_until.items() if now < until}
@@ -361,10 +361,6 @@ class SimulatedRig:
                         else:
                             injections[seg] = kind
                     self._injections = rest
-                if self.segments[0] not in silent:
-                    self._tx(codec.ID_SYNC, codec.encode_sync(counter))
-                    if self.record_lateness:
-                        self.sync_lateness_s.append(time.time() - (self.t0_s + k * self.period_s))
                 released, self._held = self._held, []
                 burst = []
                 master_silent = self.segments[0] in silent
@@ -381,6 +377,15 @@ class SimulatedRig:
                     burst.extend(frames)
                 # Arbitration: lower id first (all ACCEL frames, then all GYRO frames).
                 burst.sort(key=lambda f: f[0])
+                delay = deadline - time.time()
+                if delay > 0 and self._stop.wait(delay):
+                    break                               # stopped: do not send this sample early
+                if delay < -self.period_s:
+                    self.late_deadlines += 1
+                if not master_silent:
+                    self._tx(codec.ID_SYNC, codec.encode_sync(counter))
+                    if self.record_lateness:
+                        self.sync_lateness_s.append(time.time() - (self.t0_s + k * self.period_s))
                 for can_id, payload in burst + released:
                     self._tx(can_id, payload)
                 for i, seg in enumerate(self.segments):
@@ -419,6 +424,7 @@ class SimulatedRig:
                 if delay < -self.board_period_s[seg]:
                     self.late_deadlines += 1
                 now = time.monotonic()
+                self.send_time_monotonic = now
                 counter = (self.board_counter_start[seg] + k) & codec.SYNC_COUNTER_MASK
                 with self._lock:
                     silent = now < self._silent_until.get(seg, 0.0)

@@ -365,14 +365,20 @@ def test_any_frame_sequence_is_absorbed(frames):
     s = BoardStream(B)
     cfg(s)
     last = None
+    missed = []
     for i, (can_id, data) in enumerate(frames):
         smp = s.handle(can_id, data, 100.0 + 0.001 * i)
         if smp is not None:
             assert last is None or smp.index > last
             assert np.all(np.isfinite(smp.accel)) and np.all(np.isfinite(smp.gyro)) and math.isfinite(smp.stamp_s)
             last = smp.index
+        for m in s.missed(100.0 + 0.001 * i):
+            assert math.isfinite(m.stamp_s)
+            missed.append(m.index)
+        assert len(s._owed) <= 8
     c = s.counters
     assert c["frames"] == len(frames) + 1
+    assert len(missed) == c["missed_sync_window"] and len(set(missed)) == len(missed)
 
 
 def test_first_rx_is_the_accel_frames_receive_time():
@@ -381,3 +387,90 @@ def test_first_rx_is_the_accel_frames_receive_time():
     cfg(s)
     (smp,) = sample(s, 3, t=7.0)
     assert smp.first_rx_s == pytest.approx(7.0 + 1e-4)
+
+
+# --- SYNC window ---------------------------------------------------------------------------
+def streaming(window_s=0.0, n=20):
+    """A 100 Hz board that streamed ``n`` samples, frames 0.1-0.2 ms after each SYNC."""
+    s = BoardStream(B, sync_window_s=window_s)
+    cfg(s)
+    for k in range(n):
+        assert len(sample(s, k)) == 1
+        assert s.missed(k * 0.01 + 2e-4) == []
+    return s
+
+
+def test_the_automatic_sync_window_is_half_a_period_for_prompt_frames_and_grows_with_the_delay():
+    s = streaming()
+    assert s.sync_window_s() == pytest.approx(0.005)           # 2 x 0.2 ms + 0.5 ms < half a period
+    # A board whose sample completes 4 ms after SYNC: 2 x 4 + 0.5 ms.
+    s.handle(codec.ID_SYNC, codec.encode_sync(20), 0.20)
+    s.handle(codec.accel_id(B), codec.encode_sample(20, 0, 0, 4096), 0.2035)
+    assert s.handle(codec.gyro_id(B), codec.encode_sample(20, 0, 0, 0), 0.204) is not None
+    assert s.sync_window_s() == pytest.approx(0.0085)
+    assert s.counters["after_sync_window"] == 0                 # 4 ms was within the 5 ms window
+    # Capped at two periods; a fixed window is what it says.
+    s.handle(codec.ID_SYNC, codec.encode_sync(21), 0.21)
+    s.handle(codec.accel_id(B), codec.encode_sample(21, 0, 0, 4096), 0.23)
+    s.handle(codec.gyro_id(B), codec.encode_sample(21, 0, 0, 0), 0.235)
+    assert s.sync_window_s() == pytest.approx(0.02)
+    assert s.counters["after_sync_window"] == 1                 # 25 ms after its SYNC, window 8.5 ms
+    assert streaming(window_s=0.003).sync_window_s() == 0.003
+    with pytest.raises(ValueError, match="sync_window_s"):
+        BoardStream(B, sync_window_s=-1.0)
+
+
+def test_a_board_that_stops_is_reported_once_at_the_end_of_the_sync_window():
+    s = streaming()
+    s.handle(codec.ID_SYNC, codec.encode_sync(20), 0.20)       # the board's frames never come
+    assert s.next_window_end_s() == pytest.approx(0.205)
+    assert s.missed(0.2049) == []
+    (m,) = s.missed(0.2051)
+    assert m.index == 20
+    # The stamp the sample would have had: on the SYNC clock, less the filter delay.
+    assert m.stamp_s == pytest.approx(s.clock.stamp(20) - s.filter_delay_s)
+    for k in range(21, 40):                                     # silent on: not reported again
+        s.handle(codec.ID_SYNC, codec.encode_sync(k), k * 0.01)
+        assert s.missed(k * 0.01 + 0.009) == []
+    assert s.counters["missed_sync_window"] == 1
+    (back,) = sample(s, 40)                                     # back: the next miss is reported
+    assert back.index == 40 and s.counters["dropped_samples"] == 20
+    s.handle(codec.ID_SYNC, codec.encode_sync(41), 0.41)
+    (m,) = s.missed(0.42)
+    assert m.index == 41 and s.counters["missed_sync_window"] == 2
+
+
+def test_a_sync_that_does_not_come_is_not_a_miss_of_the_board():
+    # The SYNC master's silence stops every board: the joint-angle node's all-silent watch
+    # reports that; a simulated master's SYNC is often several ms late.
+    s = streaming()
+    assert s.next_window_end_s() is None and s.missed(0.5) == []
+
+
+def test_a_skipped_sample_is_reported_when_the_next_one_comes_first():
+    s = streaming(window_s=0.009)
+    s.handle(codec.ID_SYNC, codec.encode_sync(20), 0.20)
+    s.handle(codec.ID_SYNC, codec.encode_sync(21), 0.21)       # 20 skipped (I2C read failed)
+    sample(s, 21, sync=False, t=0.21)
+    (m,) = s.missed(0.2102)                                     # before 20's window closed
+    assert m.index == 20
+
+
+def test_a_sample_in_its_window_is_not_reported_and_nothing_is_owed_before_streaming():
+    s = streaming()
+    s.handle(codec.ID_SYNC, codec.encode_sync(20), 0.20)
+    assert len(sample(s, 20, sync=False, t=0.2045)) == 1       # 4.7 ms: inside 5 ms
+    assert s.missed(1.0) == [] and s.next_window_end_s() is None
+    assert s.sync_window_s() == pytest.approx(0.0099, abs=2e-4)   # now 2 x 4.7 + 0.5 ms
+    fresh = BoardStream(B)                                      # no CONFIG yet, never streamed
+    for k in range(5):
+        fresh.handle(codec.ID_SYNC, codec.encode_sync(k), k * 0.01)
+    assert fresh.missed(1.0) == [] and fresh.next_window_end_s() is None
+
+
+def test_a_sample_reported_missed_that_comes_after_all_is_published_and_counted():
+    s = streaming()
+    s.handle(codec.ID_SYNC, codec.encode_sync(20), 0.20)
+    assert [m.index for m in s.missed(0.206)] == [20]
+    (late,) = sample(s, 20, sync=False, t=0.207)               # nothing recorded is lost
+    assert late.index == 20 and s.counters["after_sync_window"] == 1

@@ -311,3 +311,41 @@ def test_every_injected_fault_is_diagnosed_within_one_second_and_recovers(ros):
         hit = next((t for t, lv, m in after if lv == 2 and "bus down" in m), None)
         assert hit is not None and hit - t_bus < 1.0, f"{seg}: bus-off shown late or never: {after[:4]}"
         assert after[-1][1] == 0, f"{seg} did not recover from the bus-off: {after[-3:]}"
+
+
+def test_a_silent_board_is_reported_missed_once_with_the_stamp_of_its_first_missing_sample(ros):
+    from std_msgs.msg import Header
+    from imu_driver.ros_common import MISSED_SAMPLE_QOS
+    ctx, executor, add = ros
+    rig, got, diags = _rig_and_bridges(ctx, add, f"t-{uuid.uuid4().hex[:8]}", duration_s=4.0)
+    listener = add(Node("missed_listener", context=ctx))
+    missed = {s: [] for s in SEGS}
+    for seg in SEGS:
+        listener.create_subscription(Header, f"/{seg}/imu/missed", lambda m, s=seg: missed[s].append(m),
+                                     MISSED_SAMPLE_QOS)
+    _spin_for(executor, 0.3)
+    rig.start()
+    try:
+        _spin_for(executor, 1.2)
+        rig.silence("shank_r", 0.5)
+        _spin_for(executor, 1.0)
+        rig.fail_sensor("foot_r", 0.5)     # heartbeats go on, no samples
+        _spin_for(executor, 1.0)
+        rig.silence("pelvis", 0.3)         # the SYNC master: no SYNC, every board stops
+        _spin_for(executor, 0.8)
+    finally:
+        rig.stop()
+    for seg in SEGS:
+        stamps = [stamp_to_ns(x.header.stamp) for x in got[seg]]
+        gaps = [i for i in range(1, len(stamps)) if stamps[i] - stamps[i - 1] > 15_000_000]
+        # Each gap's first missing sample is reported once: one period after the last one
+        # received, with the stamp it would have had (the SYNC master's: on every board).
+        assert len(gaps) == (2 if seg in ("shank_r", "foot_r") else 1), f"{seg}: {len(gaps)} gaps"
+        # The SYNC master's silence (the last gap) is no board's miss: no SYNC, nothing owed.
+        assert len(missed[seg]) == len(gaps) - 1, f"{seg}: {len(missed[seg])} reports for {len(gaps) - 1} gaps"
+        for i, m in zip(gaps, missed[seg]):
+            assert m.frame_id == got[seg][0].header.frame_id
+            assert abs(stamp_to_ns(m.stamp) - stamps[i - 1] - 10_000_000) < 1_000_000
+    _, v = _last_status(diags, "shank_r")
+    assert int(v["missed_sync_window"]) == 1 and int(v["after_sync_window"]) == 0
+    assert 4.9 <= float(v["sync_window_ms"]) <= 20.0

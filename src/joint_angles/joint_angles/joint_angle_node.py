@@ -13,7 +13,9 @@ Pairing (depends only on stamps, so a replay pairs as the live run did):
   ``segments`` order present in it;
 * an instant is published, oldest first, as soon as every segment has either
   delivered its sample or delivered a newer one (RELIABLE delivery is in order per
-  publisher, so the older one will not come), or the segment is known absent;
+  publisher, so the older one will not come), or the segment is known absent, or its
+  bridge reported that sample missed (``<seg>/imu/missed``: no frame within the SYNC
+  window; then it is not waited for from that stamp on until it sends again);
 * otherwise it is published one deadline (plus a 0.3 ms grace, see ``_on_deadline``)
   after its first sample arrived, with the joints of the missing segments NaN
   (``deadline_s``; by default automatic: 1.2 sample periods, or 1.5 x the largest arrival
@@ -34,12 +36,14 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import Header
 
 from imu_driver import latency_trace
-from imu_driver.contract import RIGHT_LEG_SEGMENTS, TOPIC_IMU, TOPIC_JOINT_ANGLES
+from imu_driver.contract import RIGHT_LEG_SEGMENTS, TOPIC_IMU, TOPIC_IMU_MISSED, TOPIC_JOINT_ANGLES
 from imu_driver.imu_cdr import (ORIENTATION, ORIENTATION_COVARIANCE, decode_imu, encode_joint_state,
                                 encode_string_sequence, imu_fields)
-from imu_driver.ros_common import (IMU_QOS, JOINT_ANGLES_QOS, DiagnosticsPublisher, ParameterError,
+from imu_driver.ros_common import (IMU_QOS, JOINT_ANGLES_QOS, MISSED_SAMPLE_QOS, DiagnosticsPublisher,
+                                   ParameterError,
                                    SerializedPublisher, WarningThrottle, declare, refuse_read_only_changes, run_node)
 from imu_driver.rotations import xyzw_values_to_wxyz
 
@@ -87,7 +91,8 @@ class _Instant(PendingInstant):
 
 class _SegmentState:
     __slots__ = ("newest_ns", "last_wall", "received", "late", "non_finite", "timeouts", "absent",
-                 "last_late_wall", "bad_stamp", "last_accept_wall", "period_ns")
+                 "last_late_wall", "bad_stamp", "last_accept_wall", "period_ns", "missed_from_ns",
+                 "missed_reports")
 
     def __init__(self):
         self.newest_ns = -1
@@ -101,6 +106,8 @@ class _SegmentState:
         self.bad_stamp = 0
         self.last_accept_wall = -math.inf
         self.period_ns = 0        # the latest stamp step, for the tolerance check
+        self.missed_from_ns = None   # its bridge reported the sample of this stamp missed
+        self.missed_reports = 0
 
 
 class JointAngleNode(Node):
@@ -169,12 +176,14 @@ class JointAngleNode(Node):
         self._joint_status = {n: (DiagnosticsPublisher.WARN, "no data yet") for n in self._names}
         self._last_extra_diag = -math.inf
         self._diag_dirty = False
+        self._diag_changed = set()   # joints whose status changed since /diagnostics was told
         self._warn = WarningThrottle(self.get_logger())  # per (problem, segment), 5 s
 
         self._pub = SerializedPublisher(self.create_publisher(JointState, TOPIC_JOINT_ANGLES, JOINT_ANGLES_QOS))
         self._names_cdr = encode_string_sequence(self._names)
         self._latency_trace = latency_trace.from_environment("joint_angles_out", self.get_fully_qualified_name())
         self._spread_trace = latency_trace.from_environment("instant_spread", self.get_fully_qualified_name())
+        self._missed_trace = latency_trace.from_environment("missed_in", self.get_fully_qualified_name())
         # Only the incompatible-QoS event per subscription (a useful warning), not rclpy's
         # default set: every event handler is one more waitable the executor rebuilds its
         # wait set with on each wake-up, i.e. per message.
@@ -182,6 +191,14 @@ class JointAngleNode(Node):
             Imu, f"{seg}/{TOPIC_IMU}", lambda data, seg=seg: self._on_imu(data, seg), IMU_QOS, raw=True,
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
                                                        use_default_callbacks=False))
+            for seg in self._segments]
+        # The bridges' missed-sample reports: a silent board's joints go NaN at the end of
+        # its SYNC window (~half a sample period) instead of at the deadline.
+        self._missed_subs = [self.create_subscription(
+            Header, f"{seg}/{TOPIC_IMU_MISSED}", lambda msg, seg=seg: self._on_missed(msg, seg),
+            MISSED_SAMPLE_QOS, event_callbacks=SubscriptionEventCallbacks(
+                incompatible_qos=lambda e: self._on_incompatible_qos(e, TOPIC_IMU_MISSED),
+                use_default_callbacks=False))
             for seg in self._segments]
         self._diag = DiagnosticsPublisher(self, hardware_id="joint_angles", period_s=diag_period)
         for name in self._names:
@@ -202,6 +219,9 @@ class JointAngleNode(Node):
         self._silence_timer = self.create_timer(self._silence_s, self._on_all_silent, clock=self._steady,
                                                 autostart=False)
         self._all_silent = False
+        # Every segment went absent at once (the watch): the first sample back makes them
+        # all waited for again, so the first instant back is not published with one segment.
+        self._absent_by_silence = False
         # The deadline and the all-silent watch follow the measured sample period.
         self.create_timer(_TIMING_UPDATE_S, self._on_timing_tick, clock=self._steady)
         deadline = (f"{self._deadline_s * 1e3:.1f} ms" if self._deadline_param else
@@ -213,9 +233,9 @@ class JointAngleNode(Node):
             f"sync tolerance {tol * 1e3:.1f} ms, deadline {deadline}, "
             f"heading correction {'on' if heading_on else 'off'}, NaN above {math.degrees(self._max_sigma):.1f} deg")
 
-    def _on_incompatible_qos(self, event) -> None:
-        self.get_logger().error(f"an imu/data publisher has an incompatible QoS (policy {event.last_policy_kind}); "
-                                f"its samples will not arrive")
+    def _on_incompatible_qos(self, event, topic: str = TOPIC_IMU) -> None:
+        self.get_logger().error(f"a {topic} publisher has an incompatible QoS (policy {event.last_policy_kind}); "
+                                f"its messages will not arrive")
 
     # --- parameters ----------------------------------------------------------------------
     def _on_set_parameters(self, params):
@@ -303,9 +323,11 @@ class JointAngleNode(Node):
             if not st.absent:
                 st.absent = True
                 st.timeouts += 1
+        self._absent_by_silence = True
         text = f"NaN: no imu/data from any segment after stamp {newest * 1e-9:.3f} s (all silent: no instant to publish)"
         for name in self._names:
             self._joint_status[name] = (DiagnosticsPublisher.ERROR, text)
+        self._diag_changed.update(self._names)
         self._warn.warning("all_silent", lambda: (
             f"no imu/data from any segment for {self._silence_s * 1e3:.1f} ms after instant "
             f"{newest * 1e-9:.3f} s: nothing to publish until one returns"))
@@ -347,9 +369,10 @@ class JointAngleNode(Node):
             return
         if self._last_published_ns is not None and t_ns <= self._last_published_ns + self._tol_ns:
             self._note_late_arrival(t_ns, now)
-            if st.absent:
+            if st.absent or self._back_after_missed(st, t_ns):
                 # Back from silence: its first sample may be for an instant already out.
                 st.absent = False
+                st.missed_from_ns = None
                 st.newest_ns = max(st.newest_ns, t_ns)
                 self.get_logger().info(f"{seg}: samples again, its joints resume")
                 return
@@ -359,9 +382,15 @@ class JointAngleNode(Node):
                 f"{seg}: sample {t_ns * 1e-9:.3f} s arrived after its instant was published "
                 f"({st.late} dropped so far)"))
             return
-        if st.absent:
+        if st.absent or self._back_after_missed(st, t_ns):
             st.absent = False
+            st.missed_from_ns = None
             self.get_logger().info(f"{seg}: samples again, its joints resume")
+        if self._absent_by_silence:
+            # Back after every segment was silent: wait (a deadline at most) for all of them.
+            self._absent_by_silence = False
+            for other in self._state.values():
+                other.absent = False
         st.last_accept_wall = now
         if t_ns > st.newest_ns:
             if st.newest_ns > 0:
@@ -380,6 +409,41 @@ class JointAngleNode(Node):
             instant.sigmas[seg] = math.sqrt(max(cov[0], cov[4]))  # about world x / y: inclination
         self._flush(now)
         self._arm_timer(now)
+
+    def _on_missed(self, msg: Header, seg: str) -> None:
+        """``seg``'s bridge reports the sample stamped ``msg.stamp`` missed (none within the
+        SYNC window): the instants from that stamp on do not wait for ``seg`` until it
+        sends again. Ignored if already known or the sample came after all."""
+        t_ns = msg.stamp.sec * 1_000_000_000 + msg.stamp.nanosec
+        if self._missed_trace is not None:
+            self._missed_trace.point(t_ns, time.time())
+        st = self._state[seg]
+        if st.absent or st.missed_from_ns is not None or t_ns <= st.newest_ns:
+            return
+        if self._last_published_ns is not None and t_ns <= self._last_published_ns + self._tol_ns:
+            return   # its instant is out already
+        now = time.monotonic()
+        st.missed_from_ns = t_ns
+        st.missed_reports += 1
+        self._warn.warning(("missed", seg), lambda: (
+            f"{seg}: its bridge reports no sample in the SYNC window at stamp {t_ns * 1e-9:.3f} s; "
+            f"its joints are NaN until it returns"))
+        # Its joints are NaN from that instant on: say so now, not once the instant's other
+        # samples are in (they come through the fusion, a few ms behind this report).
+        text = "NaN: " + self._explain(f"segment {seg} missing", now)
+        for name, _kind, _side, _comp, prox, dist in self._layout:
+            if seg in (prox, dist) and self._joint_status[name][0] < DiagnosticsPublisher.ERROR:
+                self._joint_status[name] = (DiagnosticsPublisher.ERROR, text)
+                self._diag_changed.add(name)
+                self._diag_dirty = True
+        self._publish_diag_if_dirty(now, force=True)
+        self._flush(now)
+        self._arm_timer(now)
+
+    def _back_after_missed(self, st: _SegmentState, t_ns: int) -> bool:
+        """Whether a sample stamped ``t_ns`` ends a reported miss: it is for the missed
+        instant or a later one (one sent before the miss was reported is not)."""
+        return st.missed_from_ns is not None and t_ns >= st.missed_from_ns - self._tol_ns
 
     def _note_late_arrival(self, t_ns: int, now: float) -> None:
         """A sample for an instant already published: how long after that instant's first
@@ -454,8 +518,7 @@ class JointAngleNode(Node):
             if len(inst.samples) == self._n_segments:
                 waiting = ()
             else:
-                waiting = [s for s in self._segments if s not in inst.samples
-                           and not self._state[s].absent and self._state[s].newest_ns <= limit]
+                waiting = [s for s in self._segments if s not in inst.samples and self._waited_for(s, inst, limit)]
             if waiting:
                 if not (timeouts and inst.overdue):
                     return
@@ -468,6 +531,15 @@ class JointAngleNode(Node):
                         f"{inst.key_ns * 1e-9:.3f} s; its joints are NaN until it returns"))
             self._pending.pop(0)
             self._publish(inst, now)
+
+    def _waited_for(self, seg: str, inst: _Instant, limit: int) -> bool:
+        """Whether ``inst`` (not holding ``seg``) waits for ``seg``: not if it is absent,
+        sent a newer sample already, or its bridge reported this instant's sample (or an
+        earlier one since) missed."""
+        st = self._state[seg]
+        if st.absent or st.newest_ns > limit:
+            return False
+        return st.missed_from_ns is None or limit < st.missed_from_ns
 
     # --- output --------------------------------------------------------------------------
     def _publish(self, inst: _Instant, now: float) -> None:
@@ -493,17 +565,24 @@ class JointAngleNode(Node):
         positions = angles.tolist()
         efforts = sigma.tolist()
         changed = worse = False
+        # A segment reported missed from a later instant on: its joints' ERROR (said on the
+        # report) stands through the older instants still going out valid.
+        missed_later = [s for s in self._segments if self._state[s].missed_from_ns is not None
+                        and self._state[s].missed_from_ns > inst.key_ns + self._tol_ns]
         for j, name in enumerate(self._names):
             if over[j]:
                 status = (DiagnosticsPublisher.WARN,
                           f"NaN: uncertainty {math.degrees(sample.sigma[j]):.1f} deg above max_uncertainty_deg")
             elif sample.valid[j]:
+                if missed_later and (self._layout[j][4] in missed_later or self._layout[j][5] in missed_later):
+                    continue
                 status = (DiagnosticsPublisher.OK, "valid")
             else:
                 status = (DiagnosticsPublisher.ERROR, "NaN: " + self._explain(sample.reasons[j], now))
             if status != self._joint_status[name]:
                 worse = worse or status[0] > self._joint_status[name][0]
                 self._joint_status[name] = status
+                self._diag_changed.add(name)
                 changed = True
         # The input's header; serialized here and sent with the GIL released
         # (ros_common.SerializedPublisher): the same JointState on the wire.
@@ -522,11 +601,16 @@ class JointAngleNode(Node):
     def _publish_diag_if_dirty(self, now: float, force: bool = False) -> None:
         # A joint changed state: tell /diagnostics now, not at the next summary. A joint
         # getting worse is always told at once; recoveries at most once per 10 ms (a
-        # flapping input would flood it), the rest follows from the deadline timer.
+        # flapping input would flood it), the rest follows from the deadline timer. Only
+        # the joints that changed (the whole array of 7 segments costs ~0.4 ms, two joints
+        # 0.08 ms), and with a recovery the inputs' counts too (0.2 ms).
         if self._diag_dirty and (force or now - self._last_extra_diag >= _DIAG_MIN_INTERVAL_S - 1e-4):
             self._diag_dirty = False
             self._last_extra_diag = now
-            self._diag.publish()
+            changed, self._diag_changed = self._diag_changed, set()
+            if not force:
+                changed.add("inputs")
+            self._diag.publish(only=changed)
 
     def _explain(self, reason: str, now: float) -> str:
         parts = []
@@ -540,6 +624,9 @@ class JointAngleNode(Node):
                 parts.append(f"segment {s} lagging (samples arrive after the deadline)")
             elif st.last_wall is None:
                 parts.append(f"segment {s} missing (never received)")
+            elif st.missed_from_ns is not None:
+                parts.append(f"segment {s} missing (its bridge got no sample within the SYNC window, "
+                             f"from stamp {st.missed_from_ns * 1e-9:.3f} s)")
             else:
                 # Stable while the segment stays silent (a changing text would re-publish
                 # /diagnostics at every instant).
@@ -563,6 +650,7 @@ class JointAngleNode(Node):
             values[f"{s}.late_dropped"] = st.late
             values[f"{s}.non_finite"] = st.non_finite
             values[f"{s}.deadline_missed"] = st.timeouts
+            values[f"{s}.missed_reported"] = st.missed_reports
             values[f"{s}.bad_stamp"] = st.bad_stamp
             if st.last_wall is None or now - st.last_wall > 1.0:
                 silent.append(s)
@@ -580,7 +668,7 @@ class JointAngleNode(Node):
         return worst, "all segments streaming", values
 
     def destroy_node(self):
-        for trace in (self._latency_trace, self._spread_trace):
+        for trace in (self._latency_trace, self._spread_trace, self._missed_trace):
             if trace is not None:
                 trace.close()
         return super().destroy_node()

@@ -1,4 +1,5 @@
 """JointAngleNode over real DDS: pairing, stamps, NaN input, missing sensor, controller QoS."""
+import gc
 import math
 import re
 import time
@@ -225,7 +226,60 @@ def test_every_segment_silent_is_an_error_on_every_joint_then_clears(harness):
     send(30, 40)
     assert harness.wait_for(lambda: all(level == b"\x00" for level, _ in joint_statuses().values()), timeout=3.0), \
         joint_statuses()
-    assert all(math.isfinite(p) for _, m in harness.received()[31:] for p in m.position)
+    # The first instant back waits for every segment (all were absent): not one alone.
+    assert all(math.isfinite(p) for _, m in harness.received()[30:] for p in m.position)
+
+
+def test_a_bridges_missed_sample_report_ends_the_wait_for_that_segment_at_once(harness):
+    # The foot's bridge reports the sample of instant 20 missed (no frame in its SYNC
+    # window): instants 20-59 go out without the foot at once, not after the 0.5 s
+    # deadline (or the foot's return 0.4 s later); instant 19, whose foot sample arrives after the report, still waits for it.
+    from std_msgs.msg import Header
+    from imu_driver.ros_common import MISSED_SAMPLE_QOS, ns_to_stamp
+    start_right_leg(harness, deadline_s=0.5, diagnostics_period_s=30.0)
+    missed_pub = harness.node.create_publisher(Header, "foot_r/imu/missed", MISSED_SAMPLE_QOS)
+    deadline = time.monotonic() + 10.0
+    while missed_pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    sent_at = {}
+    for k in range(70):
+        ori, _ = posture(k)
+        t_ns = T0_NS + k * PERIOD_NS
+        sent_at[k] = time.monotonic()
+        for seg in RIGHT_LEG_SEGMENTS:
+            if seg == "foot_r" and 20 <= k < 60:
+                continue
+            if seg == "foot_r" and k == 19:
+                report = Header(frame_id="foot_r")
+                ns_to_stamp(t_ns + PERIOD_NS, report.stamp)
+                missed_pub.publish(report)
+                time.sleep(0.02)           # the report arrives before this instant's foot sample
+            harness.publish(seg, t_ns, ori[seg])
+        time.sleep(0.01)
+    assert harness.wait_for(lambda: len(harness.joint_states) >= 70, timeout=5.0)
+    got = harness.received()
+    assert [stamp_to_ns(m.header.stamp) for _, m in got] == [T0_NS + k * PERIOD_NS for k in range(70)]
+    names = list(got[0][1].name)
+    ankle, knee = names.index("ankle_dorsiflexion_r"), names.index("knee_flexion_r")
+    for k, (t_rx, msg) in enumerate(got):
+        if k != 60:   # the first sample back may come after its instant went out without it
+            assert math.isnan(msg.position[ankle]) == (20 <= k < 60), k
+        assert math.isfinite(msg.position[knee]), k
+        if 20 <= k < 60:
+            # Half the 0.5 s deadline is a wide margin on a loaded host; waiting for the
+            # deadline would take longer than it.
+            assert t_rx - sent_at[k] < 0.25, f"instant {k} waited {t_rx - sent_at[k]:.3f} s"
+    # The ERROR came with the report, before instant 19 went out (it still waited for the
+    # foot), and did not flap back to valid for it: ERROR once, then valid once back.
+    ankle_diag = [(t, st.level, st.message) for t, st in harness.diag_statuses() if "ankle_dorsiflexion_r" in st.name]
+    changes = [d for i, d in enumerate(ankle_diag) if i == 0 or d[1:] != ankle_diag[i - 1][1:]]
+    assert [lvl for _, lvl, _ in changes] == [b"\x00", b"\x02", b"\x00"], changes
+    assert "SYNC window" in changes[1][2]
+    assert changes[1][0] < got[19][0], "the report's ERROR was not said before instant 19 went out"
+    assert harness.wait_for(lambda: any("ankle_dorsiflexion_r" in st.name and st.message == "valid"
+                                        for _, arr in harness.diagnostics[-1:] for st in arr.status), timeout=2.0)
+    values = _inputs_values(harness)
+    assert values["foot_r.missed_reported"] == "1" and values["foot_r.deadline_missed"] == "0"
 
 
 def test_bad_parameters_refuse_to_start(harness):
@@ -245,19 +299,26 @@ def test_missing_sensor_across_processes_goes_nan_promptly_and_recovers(harness)
     harness.wait_matched(timeout=20.0)
     n, stop_k, resume_k = 160, 50, 110
     sent_wall = {}
-    start = time.monotonic()
-    for k in range(n):
-        ori, _ = posture(k)
-        t_ns = T0_NS + k * PERIOD_NS
-        # Real-time pacing at 100 Hz.
-        delay = start + k * 0.01 - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        sent_wall[t_ns] = time.monotonic()
-        for seg in RIGHT_LEG_SEGMENTS:
-            if seg == "foot_r" and stop_k <= k < resume_k:
-                continue
-            harness.publish(seg, t_ns, ori[seg])
+    # This process stands in for the boards: a garbage-collector pass (40+ ms after the
+    # tests before) would pause every segment at once, which is not this test's fault.
+    gc.collect()
+    gc.disable()
+    try:
+        start = time.monotonic()
+        for k in range(n):
+            ori, _ = posture(k)
+            t_ns = T0_NS + k * PERIOD_NS
+            # Real-time pacing at 100 Hz.
+            delay = start + k * 0.01 - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            sent_wall[t_ns] = time.monotonic()
+            for seg in RIGHT_LEG_SEGMENTS:
+                if seg == "foot_r" and stop_k <= k < resume_k:
+                    continue
+                harness.publish(seg, t_ns, ori[seg])
+    finally:
+        gc.enable()
     assert harness.wait_for(lambda: len(harness.joint_states) >= n, timeout=10.0), \
         f"received {len(harness.joint_states)} of {n}; node stderr: {node_proc.stderr}"
     got = harness.received()
