@@ -96,3 +96,47 @@ def test_unshared_readers_are_separate():
     finally:
         canbus.release_reader(ra, a.on_frame)
         canbus.release_reader(rb, b.on_frame)
+
+
+def test_a_wake_up_asked_for_runs_every_listeners_idle_check_once_the_queue_is_empty():
+    channel = f"br-{uuid.uuid4().hex[:8]}"
+    reader_box = []
+    idle_calls = []          # (now passed, frames the asking listener had handled by then)
+
+    class Asking(_Listener):
+        def on_frame(self, msg):
+            super().on_frame(msg)
+            if msg.arbitration_id == codec.ID_SYNC:
+                reader_box[0].wake_by(time.time() + 0.03)     # a SYNC window closing in 30 ms
+
+        def on_idle(self, now):
+            idle_calls.append((now, len(self.frames)))
+            return None
+
+    a, other = Asking(), _Listener()
+    other_idle = []
+    ra = canbus.attach_reader("virtual", channel, 1000000, 0.05, 0.2, _board_filters(2), a.on_frame, a.on_state,
+                              a.on_error, on_idle=a.on_idle)
+    reader_box.append(ra)
+    canbus.attach_reader("virtual", channel, 1000000, 0.05, 0.2, _board_filters(3), other.on_frame,
+                         other.on_state, other.on_error, on_idle=lambda now: other_idle.append(now))
+    tx = can.Bus(interface="virtual", channel=channel)
+    try:
+        assert _wait(lambda: a.states == ["up"])
+        time.sleep(0.2)
+        assert idle_calls == [] and other_idle == []          # nobody asked: no idle checks
+        t_sync = time.time()
+        tx.send(can.Message(arbitration_id=codec.ID_SYNC, data=codec.encode_sync(1), is_extended_id=False))
+        # Frames keep coming for 20 ms: the check waits for them, then for the time asked.
+        for _ in range(4):
+            time.sleep(0.005)
+            tx.send(can.Message(arbitration_id=codec.accel_id(2), data=b"\x00" * 8, is_extended_id=False))
+        assert _wait(lambda: idle_calls and other_idle, timeout=1.0)
+        time.sleep(0.2)
+        (now, handled), = idle_calls                          # once, not again without a new request
+        assert now >= t_sync + 0.03 and handled == 5          # after the time asked, every frame handled
+        assert len(other_idle) == 1                           # every listener's check runs
+    finally:
+        canbus.release_reader(ra, a.on_frame)
+        canbus.release_reader(ra, other.on_frame)
+        tx.shutdown()
