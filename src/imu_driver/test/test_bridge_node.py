@@ -12,10 +12,11 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu
+from std_msgs.msg import Header
 
 from imu_driver.can_bridge_node import CanBridgeNode
 from imu_driver.contract import RIGHT_LEG_SEGMENTS
-from imu_driver.ros_common import DIAGNOSTICS_QOS, IMU_QOS, ParameterError, stamp_to_ns
+from imu_driver.ros_common import DIAGNOSTICS_QOS, IMU_QOS, MISSED_SAMPLE_QOS, ParameterError, stamp_to_ns
 from imu_driver.sensor_calibration import SensorCalibration, save_sensor_calibration
 from imu_driver.simulated_rig import SimulatedRig, synthetic_source
 from imu_driver.testing import ros_graph
@@ -314,8 +315,6 @@ def test_every_injected_fault_is_diagnosed_within_one_second_and_recovers(ros):
 
 
 def test_a_silent_board_is_reported_missed_once_with_the_stamp_of_its_first_missing_sample(ros):
-    from std_msgs.msg import Header
-    from imu_driver.ros_common import MISSED_SAMPLE_QOS
     ctx, executor, add = ros
     rig, got, diags = _rig_and_bridges(ctx, add, f"t-{uuid.uuid4().hex[:8]}", duration_s=4.0)
     listener = add(Node("missed_listener", context=ctx))

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from rclpy.parameter import Parameter
+from std_msgs.msg import Header
 
 from imu_driver.contract import RIGHT_LEG_SEGMENTS, angles_to_joint_rotation, joint_names
-from imu_driver.ros_common import CONTROLLER_QOS, ParameterError, stamp_to_ns
+from imu_driver.ros_common import CONTROLLER_QOS, MISSED_SAMPLE_QOS, ParameterError, ns_to_stamp, stamp_to_ns
 from imu_driver.rotations import Rotation
 from joint_angles.joint_angle_node import JointAngleNode
 
@@ -234,8 +235,6 @@ def test_a_bridges_missed_sample_report_ends_the_wait_for_that_segment_at_once(h
     # The foot's bridge reports the sample of instant 20 missed (no frame in its SYNC
     # window): instants 20-59 go out without the foot at once, not after the 0.5 s
     # deadline (or the foot's return 0.4 s later); instant 19, whose foot sample arrives after the report, still waits for it.
-    from std_msgs.msg import Header
-    from imu_driver.ros_common import MISSED_SAMPLE_QOS, ns_to_stamp
     start_right_leg(harness, deadline_s=0.5, diagnostics_period_s=30.0)
     missed_pub = harness.node.create_publisher(Header, "foot_r/imu/missed", MISSED_SAMPLE_QOS)
     deadline = time.monotonic() + 10.0
