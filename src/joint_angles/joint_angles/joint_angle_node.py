@@ -175,7 +175,6 @@ class JointAngleNode(Node):
         self._incomplete = 0
         self._joint_status = {n: (DiagnosticsPublisher.WARN, "no data yet") for n in self._names}
         self._last_extra_diag = -math.inf
-        self._diag_dirty = False
         self._diag_changed = set()   # joints whose status changed since /diagnostics was told
         self._warn = WarningThrottle(self.get_logger())  # per (problem, segment), 5 s
 
@@ -331,7 +330,6 @@ class JointAngleNode(Node):
         self._warn.warning("all_silent", lambda: (
             f"no imu/data from any segment for {self._silence_s * 1e3:.1f} ms after instant "
             f"{newest * 1e-9:.3f} s: nothing to publish until one returns"))
-        self._diag_dirty = True
         self._publish_diag_if_dirty(time.monotonic(), force=True)
 
     # --- input ---------------------------------------------------------------------------
@@ -369,12 +367,9 @@ class JointAngleNode(Node):
             return
         if self._last_published_ns is not None and t_ns <= self._last_published_ns + self._tol_ns:
             self._note_late_arrival(t_ns, now)
-            if st.absent or self._back_after_missed(st, t_ns):
+            if self._end_absence(st, seg, t_ns):
                 # Back from silence: its first sample may be for an instant already out.
-                st.absent = False
-                st.missed_from_ns = None
                 st.newest_ns = max(st.newest_ns, t_ns)
-                self.get_logger().info(f"{seg}: samples again, its joints resume")
                 return
             st.late += 1
             st.last_late_wall = now
@@ -382,10 +377,7 @@ class JointAngleNode(Node):
                 f"{seg}: sample {t_ns * 1e-9:.3f} s arrived after its instant was published "
                 f"({st.late} dropped so far)"))
             return
-        if st.absent or self._back_after_missed(st, t_ns):
-            st.absent = False
-            st.missed_from_ns = None
-            self.get_logger().info(f"{seg}: samples again, its joints resume")
+        self._end_absence(st, seg, t_ns)
         if self._absent_by_silence:
             # Back after every segment was silent: wait (a deadline at most) for all of them.
             self._absent_by_silence = False
@@ -435,15 +427,20 @@ class JointAngleNode(Node):
             if seg in (prox, dist) and self._joint_status[name][0] < DiagnosticsPublisher.ERROR:
                 self._joint_status[name] = (DiagnosticsPublisher.ERROR, text)
                 self._diag_changed.add(name)
-                self._diag_dirty = True
         self._publish_diag_if_dirty(now, force=True)
         self._flush(now)
         self._arm_timer(now)
 
-    def _back_after_missed(self, st: _SegmentState, t_ns: int) -> bool:
-        """Whether a sample stamped ``t_ns`` ends a reported miss: it is for the missed
-        instant or a later one (one sent before the miss was reported is not)."""
-        return st.missed_from_ns is not None and t_ns >= st.missed_from_ns - self._tol_ns
+    def _end_absence(self, st: _SegmentState, seg: str, t_ns: int) -> bool:
+        """A sample stamped ``t_ns`` from ``seg``: if the segment was absent, or reported
+        missed from that stamp or an earlier one (a sample sent before the miss does not
+        end it), it is back. Returns whether it was."""
+        back = st.absent or (st.missed_from_ns is not None and t_ns >= st.missed_from_ns - self._tol_ns)
+        if back:
+            st.absent = False
+            st.missed_from_ns = None
+            self.get_logger().info(f"{seg}: samples again, its joints resume")
+        return back
 
     def _note_late_arrival(self, t_ns: int, now: float) -> None:
         """A sample for an instant already published: how long after that instant's first
@@ -459,7 +456,7 @@ class JointAngleNode(Node):
         if self._pending:
             inst = self._pending[0]
             due = now + _DEADLINE_GRACE_S if inst.overdue else inst.first_wall + self._deadline_s
-        elif self._diag_dirty:
+        elif self._diag_changed:
             due = self._last_extra_diag + _DIAG_MIN_INTERVAL_S
         else:
             due = None
@@ -564,7 +561,7 @@ class JointAngleNode(Node):
         angles, sigma, over = suppress_uncertain(sample.angles, sample.sigma, sample.valid, self._max_sigma)
         positions = angles.tolist()
         efforts = sigma.tolist()
-        changed = worse = False
+        worse = False
         # A segment reported missed from a later instant on: its joints' ERROR (said on the
         # report) stands through the older instants still going out valid.
         missed_later = [s for s in self._segments if self._state[s].missed_from_ns is not None
@@ -583,7 +580,6 @@ class JointAngleNode(Node):
                 worse = worse or status[0] > self._joint_status[name][0]
                 self._joint_status[name] = status
                 self._diag_changed.add(name)
-                changed = True
         # The input's header; serialized here and sent with the GIL released
         # (ros_common.SerializedPublisher): the same JointState on the wire.
         self._pub.publish(encode_joint_state(sec, nanosec, frame_id, self._names_cdr, positions, (), efforts))
@@ -591,11 +587,8 @@ class JointAngleNode(Node):
             self._latency_trace.point(stamp_ns, time.time())
         self._published += 1
         self._silence_timer.reset()
-        if self._all_silent:
-            self._all_silent = False
-            changed = True
-        if changed:
-            self._diag_dirty = True
+        # Back from all silent: every joint's status left the all-silent text, so changed.
+        self._all_silent = False
         self._publish_diag_if_dirty(now, force=worse)
 
     def _publish_diag_if_dirty(self, now: float, force: bool = False) -> None:
@@ -604,8 +597,7 @@ class JointAngleNode(Node):
         # flapping input would flood it), the rest follows from the deadline timer. Only
         # the joints that changed (the whole array of 7 segments costs ~0.4 ms, two joints
         # 0.08 ms), and with a recovery the inputs' counts too (0.2 ms).
-        if self._diag_dirty and (force or now - self._last_extra_diag >= _DIAG_MIN_INTERVAL_S - 1e-4):
-            self._diag_dirty = False
+        if self._diag_changed and (force or now - self._last_extra_diag >= _DIAG_MIN_INTERVAL_S - 1e-4):
             self._last_extra_diag = now
             changed, self._diag_changed = self._diag_changed, set()
             if not force:
