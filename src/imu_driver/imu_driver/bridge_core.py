@@ -672,7 +672,7 @@ class BoardStream:
                 c["orphan_accel"] += 1
         return None
 
-    def _on_gyro(self, frame, rx_time_s=math.nan):
+    def _on_gyro(self, frame, rx_time_s):
         c = self.counters
         index = self._index_of(frame[2])
         if self._seen(index):
@@ -740,16 +740,18 @@ class BoardStream:
         """The earliest end of a SYNC window still open (s, host clock), or None."""
         return min((due for _, due in self._owed.values()), default=None)
 
-    def missed(self, now_s: float) -> list:
-        """The :class:`MissedSample` s to report by ``now_s`` (s, host clock): every frame
+    def missed(self, now_s: float):
+        """The :class:`MissedSample` s (a tuple) to report by ``now_s`` (s, host clock): every frame
         received before ``now_s`` must have been handled (call it with a frame's receive
         time after handling it, or with the time a receive found the queue empty)."""
-        for k in [k for k, (_, due) in self._owed.items() if due <= now_s]:
-            del self._owed[k]
-            self._miss(k)
+        if self._owed:      # called per frame: nothing built while nothing is owed
+            for k in [k for k, (_, due) in self._owed.items() if due <= now_s]:
+                del self._owed[k]
+                self._miss(k)
         if not self._missed:
-            return []
-        out, self._missed = self._missed, []
+            return ()
+        out = tuple(self._missed)
+        self._missed.clear()
         return out
 
     def _convert(self, index, accel_counts, gyro_counts, first_rx_s=math.nan):

@@ -324,8 +324,8 @@ class CanBridgeNode(Node):
 
     def _publish_missed(self, missed):
         for m in missed:
-            self._warn.warning("missed", f"board {self.board_id}: no sample within the SYNC window of "
-                                         f"{self.stream.sync_window_s() * 1e3:.1f} ms of SYNC {m.index}")
+            self._warn.warning("missed", lambda: (f"board {self.board_id}: no sample within the SYNC window of "
+                                                  f"{self.stream.sync_window_s() * 1e3:.1f} ms of SYNC {m.index}"))
             ns = int(round(m.stamp_s * 1e9))
             header = Header(frame_id=self.frame_id)
             header.stamp.sec, header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000

@@ -396,7 +396,7 @@ def streaming(window_s=0.0, n=20):
     cfg(s)
     for k in range(n):
         assert len(sample(s, k)) == 1
-        assert s.missed(k * 0.01 + 2e-4) == []
+        assert s.missed(k * 0.01 + 2e-4) == ()
     return s
 
 
@@ -424,14 +424,14 @@ def test_a_board_that_stops_is_reported_once_at_the_end_of_the_sync_window():
     s = streaming()
     s.handle(codec.ID_SYNC, codec.encode_sync(20), 0.20)       # the board's frames never come
     assert s.next_window_end_s() == pytest.approx(0.205)
-    assert s.missed(0.2049) == []
+    assert s.missed(0.2049) == ()
     (m,) = s.missed(0.2051)
     assert m.index == 20
     # The stamp the sample would have had: on the SYNC clock, less the filter delay.
     assert m.stamp_s == pytest.approx(s.clock.stamp(20) - s.filter_delay_s)
     for k in range(21, 40):                                     # silent on: not reported again
         s.handle(codec.ID_SYNC, codec.encode_sync(k), k * 0.01)
-        assert s.missed(k * 0.01 + 0.009) == []
+        assert s.missed(k * 0.01 + 0.009) == ()
     assert s.counters["missed_sync_window"] == 1
     (back,) = sample(s, 40)                                     # back: the next miss is reported
     assert back.index == 40 and s.counters["dropped_samples"] == 20
@@ -444,7 +444,7 @@ def test_a_sync_that_does_not_come_is_not_a_miss_of_the_board():
     # The SYNC master's silence stops every board: the joint-angle node's all-silent watch
     # reports that; a simulated master's SYNC is often several ms late.
     s = streaming()
-    assert s.next_window_end_s() is None and s.missed(0.5) == []
+    assert s.next_window_end_s() is None and s.missed(0.5) == ()
 
 
 def test_a_skipped_sample_is_reported_when_the_next_one_comes_first():
@@ -460,12 +460,12 @@ def test_a_sample_in_its_window_is_not_reported_and_nothing_is_owed_before_strea
     s = streaming()
     s.handle(codec.ID_SYNC, codec.encode_sync(20), 0.20)
     assert len(sample(s, 20, sync=False, t=0.2045)) == 1       # 4.7 ms: inside 5 ms
-    assert s.missed(1.0) == [] and s.next_window_end_s() is None
+    assert s.missed(1.0) == () and s.next_window_end_s() is None
     assert s.sync_window_s() == pytest.approx(0.0099, abs=2e-4)   # now 2 x 4.7 + 0.5 ms
     fresh = BoardStream(B)                                      # no CONFIG yet, never streamed
     for k in range(5):
         fresh.handle(codec.ID_SYNC, codec.encode_sync(k), k * 0.01)
-    assert fresh.missed(1.0) == [] and fresh.next_window_end_s() is None
+    assert fresh.missed(1.0) == () and fresh.next_window_end_s() is None
 
 
 def test_a_sample_reported_missed_that_comes_after_all_is_published_and_counted():
