@@ -339,7 +339,7 @@ def analyse(run: Run, ctl: gh.ControllerLog):
         gaps = np.diff(np.concatenate([[t0], arr, [t_hi]])) if arr.size else np.array([t_hi - t0])
         # First new WARN/ERROR about this fault after the injection.
         segs = ev["segments"]
-        first, first_ja = None, None
+        first, first_ja, first_ja_err = None, None, None
         deadline_ms = None   # joint_angle_node's deadline in use before the fault
         for r in diag:
             if r["t"] < t0:
@@ -362,15 +362,20 @@ def analyse(run: Run, ctl: gh.ControllerLog):
                     first = (r["t"] - t0, r["d"].split(":")[0])
                 if first_ja is None and r["d"].startswith("joint_angle_node"):
                     first_ja = r["t"] - t0
+                if first_ja_err is None and r["l"] >= 2 and r["d"].startswith("joint_angle_node"):
+                    first_ja_err = r["t"] - t0
         # A sensor that stops: the joint-angle node's report, counted from the nominal
         # instant of the first sample that never came (issue #6: within two periods).
-        ja_due = None
+        ja_due = ja_err_due = None
         if first_ja is not None and ("silent" in ev["name"] or "not answering" in ev["name"]):
             cols = [seg_idx[s] for s in (segs or rig.segments)]
             k0 = max(int(math.floor(float(rig.index_float(np.array([t0]))[0]))), 0)
             miss = np.flatnonzero(~rig.delivered[k0:, cols].all(axis=1))
             if miss.size:
-                ja_due = (t0 + first_ja - float(rig.deadline(np.array([k0 + miss[0]]))[0])) / period
+                t_miss = float(rig.deadline(np.array([k0 + miss[0]]))[0])
+                ja_due = (t0 + first_ja - t_miss) / period
+                if first_ja_err is not None and first_ja_err > first_ja:   # a WARN first
+                    ja_err_due = (t0 + first_ja_err - t_miss) / period
         # Bag: from the injection to the recovery, in sample indices (the recorder's own
         # fault: until well after its restart, so the whole gap is counted).
         bag_hi = t_hi + (RECORDER_GAP_WINDOW_S if ev["name"].startswith("recorder") else 0.0)
@@ -385,6 +390,7 @@ def analyse(run: Run, ctl: gh.ControllerLog):
             "nan_share": float((~finite[w][:, aff]).any(axis=1).mean()) if w.any() and aff.any() else math.nan,
             "stale": int(stale[w].sum()), "far": int(far[w].sum()), "gap": float(gaps.max()),
             "diag": first, "diag_ja": first_ja, "diag_ja_due_periods": ja_due, "deadline_ms": deadline_ms,
+            "diag_ja_error_due_periods": ja_err_due,
             "recovery": t_rec - t1 if math.isfinite(t_rec) else math.nan, "recovery_bound": t_next - t1,
             "raw_lost": raw_lost, "raw_delivered": int(dl.sum()), "ja_lost": ja_lost, "ja_complete": int(complete.sum()),
             "stamp_err_ms": float(stamp_err[w].max() * 1e3) if w.any() else math.nan,
@@ -437,6 +443,14 @@ def format_table(base, rows, total, run, codes, bag_notes, wall_s):
                f"{wall_s:.0f} s wall; host load average {run.load[0]:.1f} at the start, {os.getloadavg()[0]:.1f} "
                f"at the end ({os.cpu_count()} cores, shared); simulated rig process at nice "
                f"{run.rp.nice if run.rp.nice is not None else 0}, the graph's processes at {a.graph_nice}.")
+    sl = run.rp.sync_lateness_ms()
+    out.append(f"The simulated SYNC master's send lateness (a Python thread sharing the GIL with the bridges): "
+               f"p50 {sl[0]:.2f}, p99 {sl[1]:.2f}, max {sl[2]:.2f} ms.")
+    bc = run.rp.bridge_counters()
+    overdue = max(c["sync_overdue"] for c in bc.values())
+    late = max(c["sync_after_due"] for c in bc.values())
+    out.append(f"The bridges' SYNC watch: {overdue} overdue SYNC(s) reported per bridge (the most of any bridge), "
+               f"{late} of them then came late (a false report: a status flap, no data lost).")
     out.append(f"Baseline (walking, no fault, {run.baseline[1] - run.baseline[0]:.0f} s): {base['msgs']} messages "
                f"({base['rate']:.0f}/s) at the controller, {100 * base['nan']:.2f} % with a normally valid joint NaN, "
                f"stale valid {base['stale']}, >10° off {base['far']}.")
@@ -451,6 +465,8 @@ def format_table(base, rows, total, run, codes, bag_notes, wall_s):
         dd = f"{r['diag_ja_due_periods']:.2f}" if r.get("diag_ja_due_periods") is not None else "-"
         if r.get("deadline_ms") is not None and dd != "-":
             dd += f" ({r['deadline_ms']:.1f} ms)"
+        if r.get("diag_ja_error_due_periods") is not None:
+            dd = f"WARN {dd}, ERROR {r['diag_ja_error_due_periods']:.2f}"
         rec = f"{r['recovery']:.2f}" if math.isfinite(r["recovery"]) else f"> {r['recovery_bound']:.0f}"
         nan = f"{100 * r['nan_share']:.1f} %" if math.isfinite(r["nan_share"]) else "-"
         out.append(f"| {r['name']} | {r['msgs']} | {nan} | {r['stale']} | {r['far']} | {r['gap']:.2f} | "

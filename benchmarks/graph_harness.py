@@ -201,6 +201,7 @@ class RigProcess:
         self._spin.start()
         LoggedRig = make_logged_rig_class()
         self.rig = LoggedRig(self.source, self.board_ids, "virtual", channel, seed=seed)
+        self.rig.record_lateness = True   # SYNC send time - its deadline (s), for the tables
         prepare_for_streaming()   # the session and the nodes: never scanned by the collector again
 
     def _spin_loop(self):
@@ -231,6 +232,11 @@ class RigProcess:
 
     def start(self):
         self.rig.start()
+
+    def sync_lateness_ms(self):
+        """The simulated SYNC master's send lateness so far: (p50, p99, max) in ms."""
+        lat = np.asarray(self.rig.sync_lateness_s, dtype=float) * 1e3
+        return tuple(float(v) for v in np.percentile(lat, [50, 99, 100])) if len(lat) else (math.nan,) * 3
 
     def bridge_counters(self):
         return {s: dict(n.stream.counters) for s, n in self.nodes.items()}

@@ -262,6 +262,12 @@ class SampleClock:
         recent = age_s <= max(self.anchor_s, self.window_s)
         self._p, self._a = p, float(np.min((tt - p * kk)[recent]) + t0 - p * k0)
 
+    def expected_rx_s(self, k: int):
+        """When sample ``k``'s earliest frame (its SYNC) is due (s, host clock): the line
+        through the lower envelope of the receive times; None before the first frame."""
+        a, p = self._a, self._p
+        return None if a is None else a + p * k
+
     def stamp(self, k: int) -> float:
         """Host time (s) of sample ``k``; call with increasing ``k``."""
         target = self._a + self._p * k if self._a is not None else float("nan")
@@ -329,6 +335,10 @@ class SharedSampleClock:
             if last is not None and k // n < last // n:
                 return      # a bridge behind the others: that window is closed (they read it earlier)
             self._clock.observe(k, rx_time_s)
+
+    def expected_rx_s(self, k: int):
+        with self._lock:        # the line's offset and slope change together
+            return self._clock.expected_rx_s(k)
 
     def stamp(self, k: int) -> float:
         with self._lock:
@@ -398,7 +408,7 @@ class Sample:
 COUNTER_NAMES = ("frames", "samples", "dropped_samples", "duplicates", "out_of_order", "malformed_frames",
                  "unknown_ids", "orphan_accel", "orphan_gyro", "saturated_samples", "waiting_for_config",
                  "sync_frames", "heartbeats", "rig_restarts", "other_board_frames",
-                 "missed_sync_window", "after_sync_window")
+                 "missed_sync_window", "after_sync_window", "sync_overdue", "sync_after_due")
 
 
 class _RecentMax:
@@ -423,15 +433,18 @@ class _RecentMax:
 
 class MissedSample:
     """A sample the board owed for a SYNC and did not complete within the SYNC window:
-    ``index`` (SYNC counter) and ``stamp_s`` (s, host clock), the stamp it would have had."""
-    __slots__ = ("index", "stamp_s")
+    ``index`` (SYNC counter) and ``stamp_s`` (s, host clock), the stamp it would have had.
+    ``no_sync``: the SYNC itself did not come by its time (:meth:`BoardStream.sync_wait_s`):
+    no board sampled, so nothing is owed yet; a late SYNC still brings the samples."""
+    __slots__ = ("index", "stamp_s", "no_sync")
 
-    def __init__(self, index: int, stamp_s: float):
+    def __init__(self, index: int, stamp_s: float, no_sync: bool = False):
         self.index = index
         self.stamp_s = stamp_s
+        self.no_sync = no_sync
 
     def __repr__(self):
-        return f"MissedSample(index={self.index}, stamp_s={self.stamp_s:.6f})"
+        return f"MissedSample(index={self.index}, stamp_s={self.stamp_s:.6f}, no_sync={self.no_sync})"
 
 
 # Automatic SYNC window (``sync_window_s`` 0): the time after a SYNC arrived by which the
@@ -440,15 +453,27 @@ class MissedSample:
 # fixed order on a real bus), at least half a sample period (a simulated rig on a loaded
 # host sends a burst late; a real board's frames come within ~2 ms at 1 Mbit/s), at most
 # two periods (a board further behind than that is missing however busy the bus).
-# A SYNC that does not come is not a miss here: the SYNC master's timing is not the
-# boards' (a simulated one is a Python thread, late by several ms on a loaded host), and
-# with every board stopped the joint-angle node's all-silent watch reports it.
 _WINDOW_DELAY_FACTOR = 2.0
 _WINDOW_MARGIN_S = 0.0005
 _WINDOW_MIN_PERIODS = 0.5
 _WINDOW_MAX_PERIODS = 2.0
 _WINDOW_MEMORY_S = 5.0        # the delays of this long ago still count
 _OWED_MAX = 8                 # SYNCs a silent board can owe at once (older ones are dropped)
+# Automatic SYNC wait (``sync_wait_s`` 0): how long after its time on the SYNC clock's line
+# a SYNC may come before it is reported overdue (every board stops without it, so only
+# this says so within a period or two). Twice the latest SYNC lateness of the last 30 s
+# plus a margin, at least half a period, at most one: a SYNC later than that is missing
+# (the boards would be sampling on the next one); one period for the first
+# _SYNC_WAIT_WARMUP_S of streaming, while the lateness is not known. A hardware timer's SYNC is late by the
+# bus and the host's receive path only; a simulated master is a Python thread, late by up
+# to several ms on a loaded host, so the memory is long (a false report costs the
+# consumers a status flap, not data: they keep waiting for the samples).
+_SYNC_WAIT_LATENESS_FACTOR = 2.0
+_SYNC_WAIT_MARGIN_S = 0.0005
+_SYNC_WAIT_MIN_PERIODS = 0.5
+_SYNC_WAIT_MAX_PERIODS = 1.0
+_SYNC_LATENESS_MEMORY_S = 30.0
+_SYNC_WAIT_WARMUP_S = 5.0
 
 _SAT_HI, _SAT_LO = 32767, -32768
 _RECENT = 256
@@ -470,15 +495,24 @@ class BoardStream:
     stop waiting for them; only the first of a run of misses, until the board sends
     again. A sample that completes after its window is still returned, and counted
     (``after_sync_window``). ``sync_window_s`` (s): 0 = automatic (see ``_WINDOW_*``).
+
+    SYNC wait: once the board streams, the next SYNC is expected at its time on the SYNC
+    clock's line; one not received :meth:`sync_wait_s` later is returned by :meth:`missed`
+    too (``no_sync``, counted ``sync_overdue``), once until a SYNC comes; that SYNC, if it
+    is the overdue one itself, is counted ``sync_after_due``. ``sync_wait_s`` (s): 0 =
+    automatic (see ``_SYNC_WAIT_*``).
     """
 
     def __init__(self, board_id: int, expected_rate_hz: float = 100.0, calibration=None, clock=None,
-                 compensate_filter_delay: bool = True, sync_clock=None, sync_window_s: float = 0.0):
+                 compensate_filter_delay: bool = True, sync_clock=None, sync_window_s: float = 0.0,
+                 sync_wait_s: float = 0.0):
         codec.check_board_id(board_id)
-        if not (sync_window_s >= 0.0 and math.isfinite(sync_window_s)):
-            raise ValueError(f"sync_window_s must be >= 0 and finite, got {sync_window_s!r}")
+        for name, value in (("sync_window_s", sync_window_s), ("sync_wait_s", sync_wait_s)):
+            if not (value >= 0.0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be >= 0 and finite, got {value!r}")
         self.board_id = board_id
         self.fixed_sync_window_s = sync_window_s
+        self.fixed_sync_wait_s = sync_wait_s
         # The DLPF delays the measured signal (datasheet: 4.8 ms at DLPF_CFG 3); stamping
         # sample k at SYNC time minus that delay makes the stamp the time the motion happened.
         self.compensate_filter_delay = compensate_filter_delay
@@ -518,6 +552,13 @@ class BoardStream:
         self._report_misses = True
         self._reported_missed: set = set()
         self._sample_delay = _RecentMax(_WINDOW_MEMORY_S)
+        # SYNC wait: (index, host s) by which the next SYNC is due, the index reported
+        # overdue (until a SYNC comes), the largest recent SYNC lateness past the line.
+        self._sync_due = None
+        self._sync_overdue_index = None
+        self._sync_lateness = _RecentMax(_SYNC_LATENESS_MEMORY_S)
+        self._sync_watch_from_s = None    # first SYNC received while streaming (host s)
+        self._sync_lateness_known = False  # _SYNC_WAIT_WARMUP_S of SYNCs seen since
 
     @property
     def sync_heard(self) -> bool:
@@ -630,16 +671,35 @@ class BoardStream:
                 self._recent.clear()
                 self._owed.clear()
                 self._reported_missed.clear()
+                self._sync_due = self._sync_overdue_index = self._sync_watch_from_s = None
+                self._sync_lateness_known = False
                 self._sync_clock.restart(counter30)
                 self._sync_index = None
                 index = counter30
             elif 0 < back < half:
                 self.counters["out_of_order"] += 1
                 return None
+        newest = self._sync_index is None or index > self._sync_index   # not a repeat
         self._sync_index = max(index, self._sync_index or index)
-        self._sync_clock.observe(index, rx_time_s)
-        if self._last_index is not None and self._scale is not None and index > self._last_index \
-                and index not in self._owed:
+        clock = self._sync_clock
+        clock.observe(index, rx_time_s)
+        if self._sync_overdue_index is not None:
+            if index == self._sync_overdue_index:
+                self.counters["sync_after_due"] += 1    # reported overdue, came after all
+            self._sync_overdue_index = None
+        streaming = self._last_index is not None and self._scale is not None
+        if streaming and newest and math.isfinite(rx_time_s):
+            line = clock.expected_rx_s(index)
+            if line is not None:
+                self._sync_lateness.note(rx_time_s - line, rx_time_s)
+            if self._sync_watch_from_s is None:
+                self._sync_watch_from_s = rx_time_s
+            self._sync_lateness_known = rx_time_s - self._sync_watch_from_s >= _SYNC_WAIT_WARMUP_S
+            # The next SYNC is due at its time on the line (never before this one came).
+            nxt = clock.expected_rx_s(index + 1)
+            nxt = rx_time_s + clock.nominal_period_s if nxt is None else max(nxt, rx_time_s)
+            self._sync_due = (index + 1, nxt + self.sync_wait_s())
+        if streaming and index > self._last_index and index not in self._owed:
             # Streaming: the board owes this sample within the window.
             self._owed[index] = (rx_time_s, rx_time_s + self.sync_window_s())
             while len(self._owed) > _OWED_MAX:
@@ -710,6 +770,17 @@ class BoardStream:
         wanted = _WINDOW_DELAY_FACTOR * self._sample_delay.max() + _WINDOW_MARGIN_S
         return min(_WINDOW_MAX_PERIODS * period, max(_WINDOW_MIN_PERIODS * period, wanted))
 
+    def sync_wait_s(self) -> float:
+        """The SYNC wait in use (s): the fixed ``sync_wait_s``, or automatic
+        (``_SYNC_WAIT_*``, from how late past the SYNC clock's line SYNCs came lately)."""
+        if self.fixed_sync_wait_s:
+            return self.fixed_sync_wait_s
+        period = self._sync_clock.nominal_period_s
+        if not self._sync_lateness_known:
+            return _SYNC_WAIT_MAX_PERIODS * period
+        wanted = _SYNC_WAIT_LATENESS_FACTOR * self._sync_lateness.max() + _SYNC_WAIT_MARGIN_S
+        return min(_SYNC_WAIT_MAX_PERIODS * period, max(_SYNC_WAIT_MIN_PERIODS * period, wanted))
+
     def _sample_completed(self, index: int, rx_time_s: float) -> None:
         owed = self._owed.pop(index, None)
         if owed is not None and math.isfinite(rx_time_s):
@@ -737,8 +808,12 @@ class BoardStream:
         self._missed.append(MissedSample(index, self.clock.stamp(index) - self.filter_delay_s))
 
     def next_window_end_s(self):
-        """The earliest end of a SYNC window still open (s, host clock), or None."""
-        return min((due for _, due in self._owed.values()), default=None)
+        """The earliest end of a SYNC window still open or of the SYNC wait (s, host
+        clock), or None."""
+        due = min((due for _, due in self._owed.values()), default=None)
+        if self._sync_due is not None and (due is None or self._sync_due[1] < due):
+            due = self._sync_due[1]
+        return due
 
     def missed(self, now_s: float):
         """The :class:`MissedSample` s (a tuple) to report by ``now_s`` (s, host clock): every frame
@@ -748,6 +823,13 @@ class BoardStream:
             for k in [k for k, (_, due) in self._owed.items() if due <= now_s]:
                 del self._owed[k]
                 self._miss(k)
+        sync_due = self._sync_due
+        if sync_due is not None and sync_due[1] <= now_s:
+            k = sync_due[0]
+            self._sync_due = None
+            self._sync_overdue_index = k
+            self.counters["sync_overdue"] += 1
+            self._missed.append(MissedSample(k, self.clock.stamp(k) - self.filter_delay_s, no_sync=True))
         if not self._missed:
             return ()
         out = tuple(self._missed)

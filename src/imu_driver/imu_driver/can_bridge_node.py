@@ -40,7 +40,8 @@ from imu_driver.sensor_calibration import CalibrationFileError, load_sensor_cali
 
 # Counters whose increase within one diagnostics period makes the status WARN.
 _WARN_COUNTERS = ("dropped_samples", "duplicates", "out_of_order", "malformed_frames", "unknown_ids",
-                  "orphan_accel", "orphan_gyro", "saturated_samples", "after_sync_window")
+                  "orphan_accel", "orphan_gyro", "saturated_samples", "after_sync_window",
+                  "sync_after_due")
 # A frame timestamp is host epoch time if it is at most this much older than now (a
 # backlog in the receive queue is fine: then it is better than the read time) and not
 # in the future; adapters' hardware clocks (seconds since power-up) are far outside.
@@ -114,6 +115,12 @@ class CanBridgeNode(Node):
             "missed on imu/missed (the first of a run of misses) so the joint angles stop waiting for it. "
             "0: automatic, 2 x the longest SYNC-to-sample delay of the last 5 s + 0.5 ms, within 0.5-2 "
             "sample periods.", read_only=True, min_value=0.0, max_value=1.0)
+        sync_wait = declare(
+            self, "sync_wait_s", 0.0,
+            "Time after its time on the SYNC clock (s) by which the next SYNC must come, else it is reported "
+            "on imu/missed with frame_id 'no_sync' (no board sampled; consumers keep waiting, a late SYNC brings "
+            "the samples). 0: automatic, 2 x the latest SYNC lateness of the last 30 s + 0.5 ms, within 0.5-1 "
+            "sample period.", read_only=True, min_value=0.0, max_value=1.0)
         self.sample_timeout_s = declare(self, "sample_timeout_s", 0.25,
                                         "ERROR when no sample arrived for this long (board silent, SYNC master "
                                         "down, sensor failed), s.", min_value=0.02, max_value=10.0)
@@ -143,6 +150,7 @@ class CanBridgeNode(Node):
         refuse_read_only_changes(self, ("board_id", "segment", "interface", "channel", "bitrate",
                                         "sensor_calibration_file", "timestamp_source", "compensate_filter_delay", "diagnostics_period_s",
                                         "share_sync_clock", "share_bus_reader", "fault_check_period_s", "sync_window_s",
+                                        "sync_wait_s",
                                         "reopen_backoff_min_s", "reopen_backoff_max_s", "recorder_nodes",
                                         "require_recording"))
 
@@ -159,7 +167,7 @@ class CanBridgeNode(Node):
         self._sync_clock = shared_clock(self._clock_key, 1.0 / self.expected_rate_hz) if share_clock else None
         self.stream = BoardStream(self.board_id, self.expected_rate_hz, calibration,
                                   compensate_filter_delay=compensate, sync_clock=self._sync_clock,
-                                  sync_window_s=sync_window)
+                                  sync_window_s=sync_window, sync_wait_s=sync_wait)
         self.frame_id = contract.imu_frame(self.segment)
         self._lock = threading.Lock()
         self._bus_state = "opening"
@@ -216,7 +224,8 @@ class CanBridgeNode(Node):
             f"board {self.board_id} -> {self.get_namespace().rstrip('/')}/{contract.TOPIC_IMU_RAW} "
             f"(frame {self.frame_id}) on {self.interface}:{self.channel} @ {self.bitrate} bit/s; expected "
             f"{self.expected_rate_hz:g} Hz; SYNC window "
-            f"{f'{sync_window * 1e3:.1f} ms' if sync_window else 'automatic'}; "
+            f"{f'{sync_window * 1e3:.1f} ms' if sync_window else 'automatic'}, SYNC wait "
+            f"{f'{sync_wait * 1e3:.1f} ms' if sync_wait else 'automatic'}; "
             f"DLPF delay compensation {'on' if compensate else 'off'}; SYNC clock "
             f"{'shared by the bridges of this process on this bus' if share_clock else 'own'}; calibration: "
             f"{calibration.source if calibration else 'none (nominal scale, datasheet tolerances in covariance)'}; "
@@ -324,10 +333,14 @@ class CanBridgeNode(Node):
 
     def _publish_missed(self, missed):
         for m in missed:
-            self._warn.warning("missed", lambda: (f"board {self.board_id}: no sample within the SYNC window of "
-                                                  f"{self.stream.sync_window_s() * 1e3:.1f} ms of SYNC {m.index}"))
+            if m.no_sync:
+                self._warn.warning("no_sync", lambda: (f"no SYNC {m.index} within {self.stream.sync_wait_s() * 1e3:.1f} "
+                                                       f"ms of its time: no board samples without it"))
+            else:
+                self._warn.warning("missed", lambda: (f"board {self.board_id}: no sample within the SYNC window of "
+                                                      f"{self.stream.sync_window_s() * 1e3:.1f} ms of SYNC {m.index}"))
             ns = int(round(m.stamp_s * 1e9))
-            header = Header(frame_id=self.frame_id)
+            header = Header(frame_id=contract.MISSED_NO_SYNC if m.no_sync else self.frame_id)
             header.stamp.sec, header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
             if self._missed_trace is not None:
                 self._missed_trace.point(ns, time.time())
@@ -436,6 +449,7 @@ class CanBridgeNode(Node):
                 "filter_delay_compensation_ms": f"{st.filter_delay_s * 1e3:.2f}",
                 "clock_drift_ppm": f"{st.clock.drift_ppm:+.0f}",
                 "sync_window_ms": f"{st.sync_window_s() * 1e3:.2f}",
+                "sync_wait_ms": f"{st.sync_wait_s() * 1e3:.2f}",
             }
             hb = st.last_heartbeat_s
             drift_problem = st.clock.drift_problem()

@@ -45,9 +45,13 @@ SIDES = ("r", "l")
 TOPIC_IMU_RAW = "imu/data_raw"
 TOPIC_IMU = "imu/data"
 # std_msgs/Header per sample the board owed for a SYNC and did not send within the SYNC
-# window (stamp = the stamp that sample would have had): the joint-angle node stops waiting
-# for it at once instead of at its deadline. Only the first of a run of misses.
+# window (stamp = the stamp that sample would have had, frame_id the IMU frame): the
+# joint-angle node stops waiting for it at once instead of at its deadline. Only the first
+# of a run of misses. frame_id MISSED_NO_SYNC: the SYNC of that stamp did not come by its
+# time, so no board sampled; nothing is owed (a late SYNC still brings the samples), but
+# every joint stops until it comes.
 TOPIC_IMU_MISSED = "imu/missed"
+MISSED_NO_SYNC = "no_sync"
 TOPIC_CALIBRATION = "calibration"
 TOPIC_JOINT_ANGLES = "joint_angles"
 TOPIC_DIAGNOSTICS = "/diagnostics"

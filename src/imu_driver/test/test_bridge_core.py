@@ -365,7 +365,7 @@ def test_any_frame_sequence_is_absorbed(frames):
     s = BoardStream(B)
     cfg(s)
     last = None
-    missed = []
+    missed, no_sync = [], []
     for i, (can_id, data) in enumerate(frames):
         smp = s.handle(can_id, data, 100.0 + 0.001 * i)
         if smp is not None:
@@ -374,11 +374,12 @@ def test_any_frame_sequence_is_absorbed(frames):
             last = smp.index
         for m in s.missed(100.0 + 0.001 * i):
             assert math.isfinite(m.stamp_s)
-            missed.append(m.index)
+            (no_sync if m.no_sync else missed).append(m.index)
         assert len(s._owed) <= 8
     c = s.counters
     assert c["frames"] == len(frames) + 1
     assert len(missed) == c["missed_sync_window"] and len(set(missed)) == len(missed)
+    assert len(no_sync) == c["sync_overdue"] and len(set(no_sync)) == len(no_sync)
 
 
 def test_first_rx_is_the_accel_frames_receive_time():
@@ -390,14 +391,19 @@ def test_first_rx_is_the_accel_frames_receive_time():
 
 
 # --- SYNC window ---------------------------------------------------------------------------
-def streaming(window_s=0.0, n=20):
+def streaming(window_s=0.0, n=20, wait_s=0.0):
     """A 100 Hz board that streamed ``n`` samples, frames 0.1-0.2 ms after each SYNC."""
-    s = BoardStream(B, sync_window_s=window_s)
+    s = BoardStream(B, sync_window_s=window_s, sync_wait_s=wait_s)
     cfg(s)
     for k in range(n):
         assert len(sample(s, k)) == 1
         assert s.missed(k * 0.01 + 2e-4) == ()
     return s
+
+
+def board_misses(stream, now_s):
+    """The board's missed samples by ``now_s`` (not an overdue SYNC)."""
+    return tuple(m for m in stream.missed(now_s) if not m.no_sync)
 
 
 def test_the_automatic_sync_window_is_half_a_period_for_prompt_frames_and_grows_with_the_delay():
@@ -425,26 +431,57 @@ def test_a_board_that_stops_is_reported_once_at_the_end_of_the_sync_window():
     s.handle(codec.ID_SYNC, codec.encode_sync(20), 0.20)       # the board's frames never come
     assert s.next_window_end_s() == pytest.approx(0.205)
     assert s.missed(0.2049) == ()
-    (m,) = s.missed(0.2051)
+    (m,) = board_misses(s, 0.2051)
     assert m.index == 20
     # The stamp the sample would have had: on the SYNC clock, less the filter delay.
     assert m.stamp_s == pytest.approx(s.clock.stamp(20) - s.filter_delay_s)
     for k in range(21, 40):                                     # silent on: not reported again
         s.handle(codec.ID_SYNC, codec.encode_sync(k), k * 0.01)
-        assert s.missed(k * 0.01 + 0.009) == ()
+        assert s.missed(k * 0.01 + 0.009) == ()                 # the SYNCs come: none overdue
     assert s.counters["missed_sync_window"] == 1
     (back,) = sample(s, 40)                                     # back: the next miss is reported
     assert back.index == 40 and s.counters["dropped_samples"] == 20
     s.handle(codec.ID_SYNC, codec.encode_sync(41), 0.41)
-    (m,) = s.missed(0.42)
+    (m,) = board_misses(s, 0.42)
     assert m.index == 41 and s.counters["missed_sync_window"] == 2
 
 
-def test_a_sync_that_does_not_come_is_not_a_miss_of_the_board():
-    # The SYNC master's silence stops every board: the joint-angle node's all-silent watch
-    # reports that; a simulated master's SYNC is often several ms late.
-    s = streaming()
-    assert s.next_window_end_s() is None and s.missed(0.5) == ()
+def test_a_sync_that_does_not_come_is_reported_overdue_once_half_a_period_after_its_time():
+    # The SYNC master's silence stops every board: nothing is owed, but the SYNC is overdue.
+    assert streaming().sync_wait_s() == pytest.approx(0.01)    # first 5 s: a period (lateness unknown)
+    s = streaming(n=600)
+    assert s.sync_wait_s() == pytest.approx(0.005)             # prompt SYNCs: half a period
+    assert s.next_window_end_s() == pytest.approx(6.005)       # SYNC 600 due at 6.00 + 5 ms
+    assert s.missed(6.0049) == ()
+    (m,) = s.missed(6.0051)
+    assert m.no_sync and m.index == 600
+    assert m.stamp_s == pytest.approx(s.clock.stamp(600) - s.filter_delay_s)
+    assert s.missed(6.5) == () and s.next_window_end_s() is None   # once, until a SYNC comes
+    assert s.counters["sync_overdue"] == 1 and s.counters["missed_sync_window"] == 0
+    # Back after a gap: not a late SYNC; the next one is watched again.
+    (back,) = sample(s, 640)
+    assert back.index == 640 and s.counters["sync_after_due"] == 0
+    (m,) = s.missed(6.4151)
+    assert m.no_sync and m.index == 641 and s.counters["sync_overdue"] == 2
+
+
+def test_a_late_sync_is_counted_and_the_sync_wait_grows_with_the_lateness_up_to_a_period():
+    s = streaming(n=600)
+    (m,) = s.missed(6.0051)                                     # SYNC 600 overdue ...
+    (late,) = sample(s, 600, t=6.007)                           # ... and 7 ms late: its sample is published
+    assert m.index == 600 and late.index == 600 and s.counters["sync_after_due"] == 1
+    assert s.sync_wait_s() == pytest.approx(0.01)               # 2 x 7 + 0.5 ms, capped at a period
+    assert len(sample(s, 601, t=6.0115)) == 1                   # 1.5 ms late: the largest lateness counts
+    assert s.next_window_end_s() == pytest.approx(6.03)         # SYNC 602 due at its time + 10 ms
+    assert s.missed(6.0299) == ()
+    (m,) = s.missed(6.0301)
+    assert m.no_sync and m.index == 602
+    s = streaming(n=600)
+    assert len(sample(s, 600, t=6.003)) == 1                    # 3 ms late: 2 x 3 + 0.5 ms
+    assert s.sync_wait_s() == pytest.approx(0.0065)
+    assert streaming(wait_s=0.002).sync_wait_s() == 0.002       # a fixed wait is what it says
+    with pytest.raises(ValueError, match="sync_wait_s"):
+        BoardStream(B, sync_wait_s=math.nan)
 
 
 def test_a_skipped_sample_is_reported_when_the_next_one_comes_first():
@@ -460,7 +497,7 @@ def test_a_sample_in_its_window_is_not_reported_and_nothing_is_owed_before_strea
     s = streaming()
     s.handle(codec.ID_SYNC, codec.encode_sync(20), 0.20)
     assert len(sample(s, 20, sync=False, t=0.2045)) == 1       # 4.7 ms: inside 5 ms
-    assert s.missed(1.0) == () and s.next_window_end_s() is None
+    assert board_misses(s, 1.0) == ()
     assert s.sync_window_s() == pytest.approx(0.0099, abs=2e-4)   # now 2 x 4.7 + 0.5 ms
     fresh = BoardStream(B)                                      # no CONFIG yet, never streamed
     for k in range(5):
@@ -471,6 +508,6 @@ def test_a_sample_in_its_window_is_not_reported_and_nothing_is_owed_before_strea
 def test_a_sample_reported_missed_that_comes_after_all_is_published_and_counted():
     s = streaming()
     s.handle(codec.ID_SYNC, codec.encode_sync(20), 0.20)
-    assert [m.index for m in s.missed(0.206)] == [20]
+    assert [m.index for m in board_misses(s, 0.206)] == [20]
     (late,) = sample(s, 20, sync=False, t=0.207)               # nothing recorded is lost
     assert late.index == 20 and s.counters["after_sync_window"] == 1

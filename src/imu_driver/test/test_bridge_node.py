@@ -340,11 +340,14 @@ def test_a_silent_board_is_reported_missed_once_with_the_stamp_of_its_first_miss
         # Each gap's first missing sample is reported once: one period after the last one
         # received, with the stamp it would have had (the SYNC master's: on every board).
         assert len(gaps) == (2 if seg in ("shank_r", "foot_r") else 1), f"{seg}: {len(gaps)} gaps"
-        # The SYNC master's silence (the last gap) is no board's miss: no SYNC, nothing owed.
-        assert len(missed[seg]) == len(gaps) - 1, f"{seg}: {len(missed[seg])} reports for {len(gaps) - 1} gaps"
-        for i, m in zip(gaps, missed[seg]):
-            assert m.frame_id == got[seg][0].header.frame_id
+        # The SYNC master's silence (the last gap) is no board's miss (no SYNC, nothing
+        # owed): every bridge reports the overdue SYNC instead, frame_id no_sync.
+        assert len(missed[seg]) == len(gaps), f"{seg}: {len(missed[seg])} reports for {len(gaps)} gaps"
+        for n, (i, m) in enumerate(zip(gaps, missed[seg])):
+            last_gap = n == len(gaps) - 1
+            assert m.frame_id == ("no_sync" if last_gap else got[seg][0].header.frame_id)
             assert abs(stamp_to_ns(m.stamp) - stamps[i - 1] - 10_000_000) < 1_000_000
     _, v = _last_status(diags, "shank_r")
     assert int(v["missed_sync_window"]) == 1 and int(v["after_sync_window"]) == 0
-    assert 4.9 <= float(v["sync_window_ms"]) <= 20.0
+    assert int(v["sync_overdue"]) == 1
+    assert 4.9 <= float(v["sync_window_ms"]) <= 20.0 and 4.9 <= float(v["sync_wait_ms"]) <= 10.0

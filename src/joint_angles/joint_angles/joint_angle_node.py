@@ -15,7 +15,9 @@ Pairing (depends only on stamps, so a replay pairs as the live run did):
   delivered its sample or delivered a newer one (RELIABLE delivery is in order per
   publisher, so the older one will not come), or the segment is known absent, or its
   bridge reported that sample missed (``<seg>/imu/missed``: no frame within the SYNC
-  window; then it is not waited for from that stamp on until it sends again);
+  window; then it is not waited for from that stamp on until it sends again). A report
+  that the SYNC itself did not come (``frame_id`` ``no_sync``) changes no waiting (a late
+  SYNC brings every sample), only ``/diagnostics`` (every joint WARN), at once;
 * otherwise it is published one deadline (plus a 0.3 ms grace, see ``_on_deadline``)
   after its first sample arrived, with the joints of the missing segments NaN
   (``deadline_s``; by default automatic: 1.2 sample periods, or 1.5 x the largest arrival
@@ -39,7 +41,8 @@ from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Header
 
 from imu_driver import latency_trace
-from imu_driver.contract import RIGHT_LEG_SEGMENTS, TOPIC_IMU, TOPIC_IMU_MISSED, TOPIC_JOINT_ANGLES
+from imu_driver.contract import (MISSED_NO_SYNC, RIGHT_LEG_SEGMENTS, TOPIC_IMU, TOPIC_IMU_MISSED,
+                                 TOPIC_JOINT_ANGLES)
 from imu_driver.imu_cdr import (ORIENTATION, ORIENTATION_COVARIANCE, decode_imu, encode_joint_state,
                                 encode_string_sequence, imu_fields)
 from imu_driver.ros_common import (IMU_QOS, JOINT_ANGLES_QOS, MISSED_SAMPLE_QOS, DiagnosticsPublisher,
@@ -218,6 +221,10 @@ class JointAngleNode(Node):
         self._silence_timer = self.create_timer(self._silence_s, self._on_all_silent, clock=self._steady,
                                                 autostart=False)
         self._all_silent = False
+        # A bridge reported the SYNC of this stamp overdue (no board sampled): every joint's
+        # WARN until a sample of that stamp or later comes; and how often that happened.
+        self._no_sync_from_ns = None
+        self._no_sync_reports = 0
         # Every segment went absent at once (the watch): the first sample back makes them
         # all waited for again, so the first instant back is not published with one segment.
         self._absent_by_silence = False
@@ -324,6 +331,8 @@ class JointAngleNode(Node):
                 st.timeouts += 1
         self._absent_by_silence = True
         text = f"NaN: no imu/data from any segment after stamp {newest * 1e-9:.3f} s (all silent: no instant to publish)"
+        if self._no_sync_from_ns is not None:
+            text += f"; no SYNC on the bus from stamp {self._no_sync_from_ns * 1e-9:.3f} s"
         for name in self._names:
             self._joint_status[name] = (DiagnosticsPublisher.ERROR, text)
         self._diag_changed.update(self._names)
@@ -365,6 +374,8 @@ class JointAngleNode(Node):
                 f"{seg}: stamp {t_ns * 1e-9:.3f} s is more than {_STAMP_JUMP_NS * 1e-9:.0f} s from the other "
                 f"segments' ({st.bad_stamp} rejected)"))
             return
+        if self._no_sync_from_ns is not None and t_ns >= self._no_sync_from_ns - self._tol_ns:
+            self._no_sync_from_ns = None     # that SYNC came (late), or SYNC is back
         if self._last_published_ns is not None and t_ns <= self._last_published_ns + self._tol_ns:
             self._note_late_arrival(t_ns, now)
             if self._end_absence(st, seg, t_ns):
@@ -409,6 +420,9 @@ class JointAngleNode(Node):
         t_ns = msg.stamp.sec * 1_000_000_000 + msg.stamp.nanosec
         if self._missed_trace is not None:
             self._missed_trace.point(t_ns, time.time())
+        if msg.frame_id == MISSED_NO_SYNC:
+            self._on_no_sync(t_ns, seg)
+            return
         st = self._state[seg]
         if st.absent or st.missed_from_ns is not None or t_ns <= st.newest_ns:
             return
@@ -430,6 +444,36 @@ class JointAngleNode(Node):
         self._publish_diag_if_dirty(now, force=True)
         self._flush(now)
         self._arm_timer(now)
+
+    def _on_no_sync(self, t_ns: int, seg: str) -> None:
+        """``seg``'s bridge reports that the SYNC of stamp ``t_ns`` did not come by its time:
+        no board sampled. Every joint's WARN at once: the SYNC may still come late (a
+        simulated master on a loaded host is late by up to a period or two), so nothing
+        stops being waited for; if nothing comes, the all-silent watch makes it an ERROR
+        a deadline later.
+        Ignored if known already (every bridge reports it), if a sample of that stamp or a
+        later one is in, or while no segment streams here (before the fusion's first
+        output, say: the statuses tell that already)."""
+        if self._no_sync_from_ns is not None or self._last_published_ns is None:
+            return
+        now = time.monotonic()
+        if t_ns <= self._last_published_ns + self._tol_ns or not any(
+                now - st.last_accept_wall < _STREAMING_WALL_S for st in self._state.values()):
+            return
+        if t_ns <= max(st.newest_ns for st in self._state.values()) + self._tol_ns:
+            return
+        self._no_sync_from_ns = t_ns
+        self._no_sync_reports += 1
+        self._warn.warning("no_sync", lambda: (
+            f"{seg}'s bridge reports no SYNC on the bus at stamp {t_ns * 1e-9:.3f} s: no board samples, "
+            f"no joint angles until it returns"))
+        text = (f"no SYNC on the bus from stamp {t_ns * 1e-9:.3f} s (reported by {seg}'s bridge): no board "
+                f"sampled; late, or ERROR once every segment is silent")
+        for name in self._names:
+            if self._joint_status[name][0] < DiagnosticsPublisher.WARN:
+                self._joint_status[name] = (DiagnosticsPublisher.WARN, text)
+                self._diag_changed.add(name)
+        self._publish_diag_if_dirty(now, force=True)
 
     def _end_absence(self, st: _SegmentState, seg: str, t_ns: int) -> bool:
         """A sample stamped ``t_ns`` from ``seg``: if the segment was absent, or reported
@@ -566,12 +610,15 @@ class JointAngleNode(Node):
         # report) stands through the older instants still going out valid.
         missed_later = [s for s in self._segments if self._state[s].missed_from_ns is not None
                         and self._state[s].missed_from_ns > inst.key_ns + self._tol_ns]
+        # Likewise every joint's WARN, for an overdue SYNC of a later stamp.
+        no_sync_later = self._no_sync_from_ns is not None and self._no_sync_from_ns > inst.key_ns + self._tol_ns
         for j, name in enumerate(self._names):
             if over[j]:
                 status = (DiagnosticsPublisher.WARN,
                           f"NaN: uncertainty {math.degrees(sample.sigma[j]):.1f} deg above max_uncertainty_deg")
             elif sample.valid[j]:
-                if missed_later and (self._layout[j][4] in missed_later or self._layout[j][5] in missed_later):
+                if no_sync_later or (missed_later and (self._layout[j][4] in missed_later
+                                                       or self._layout[j][5] in missed_later)):
                     continue
                 status = (DiagnosticsPublisher.OK, "valid")
             else:
@@ -634,7 +681,8 @@ class JointAngleNode(Node):
         now = time.monotonic()
         values = {"instants_published": self._published, "instants_incomplete": self._incomplete,
                   "deadline_ms": round(self._deadline_s * 1e3, 2),
-                  "arrival_spread_max_ms": round(self._recent_spread_s() * 1e3, 2)}
+                  "arrival_spread_max_ms": round(self._recent_spread_s() * 1e3, 2),
+                  "no_sync_reported": self._no_sync_reports}
         worst = DiagnosticsPublisher.OK
         silent = []
         for s, st in self._state.items():

@@ -281,6 +281,67 @@ def test_a_bridges_missed_sample_report_ends_the_wait_for_that_segment_at_once(h
     assert values["foot_r.missed_reported"] == "1" and values["foot_r.deadline_missed"] == "0"
 
 
+def _joint_statuses(harness):
+    """Latest (level, message) per joint (read inside wait_for: no harness lock)."""
+    return {st.name.split(": ", 1)[1]: (st.level, st.message) for _, arr in harness.diagnostics
+            for st in arr.status if st.name.startswith("joint_angle_node: ") and not st.name.endswith(": inputs")}
+
+
+def test_a_bridges_no_sync_report_is_every_joints_warning_at_once_and_a_late_sync_still_counts(harness):
+    # The bridges report the SYNC of instant 20 overdue (frame_id no_sync): every joint's
+    # WARN at once, while instant 20 has not come; its samples then come (the SYNC was
+    # late): published valid, nothing dropped, every joint valid again. A report while
+    # nothing streams (before instant 0) is ignored; with every board stopped the
+    # all-silent status keeps the reason.
+    start_right_leg(harness, deadline_s=0.5, diagnostics_period_s=30.0)
+    pubs = [harness.node.create_publisher(Header, f"{seg}/imu/missed", MISSED_SAMPLE_QOS)
+            for seg in ("pelvis", "thigh_r")]
+    deadline = time.monotonic() + 10.0
+    while any(p.get_subscription_count() < 1 for p in pubs) and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+    def no_sync(k):
+        for pub in pubs:          # every bridge reports it
+            report = Header(frame_id="no_sync")
+            ns_to_stamp(T0_NS + k * PERIOD_NS, report.stamp)
+            pub.publish(report)
+
+    def send(k0, k1):
+        for k in range(k0, k1):
+            ori, _ = posture(k)
+            for seg in RIGHT_LEG_SEGMENTS:
+                harness.publish(seg, T0_NS + k * PERIOD_NS, ori[seg])
+            time.sleep(0.01)
+
+    no_sync(0)                    # nothing streams yet: not a fault of the graph's
+    time.sleep(0.1)
+    send(0, 20)
+    assert harness.wait_for(lambda: len(harness.joint_states) >= 20, timeout=5.0)
+    no_sync(20)
+    assert harness.wait_for(lambda: all(lvl == b"\x01" and "no SYNC on the bus from stamp 1700000000.200 s" in m
+                                        for lvl, m in _joint_statuses(harness).values()), timeout=2.0), \
+        _joint_statuses(harness)
+    assert len(harness.joint_states) == 20, "the report published no instant"
+    time.sleep(0.05)              # the late SYNC
+    send(20, 40)
+    assert harness.wait_for(lambda: len(harness.joint_states) >= 40, timeout=5.0)
+    got = harness.received()
+    assert [stamp_to_ns(m.header.stamp) for _, m in got] == [T0_NS + k * PERIOD_NS for k in range(40)]
+    assert all(math.isfinite(p) for _, m in got for p in m.position)
+    assert harness.wait_for(lambda: all(m == "valid" for _, m in _joint_statuses(harness).values()), timeout=2.0), \
+        _joint_statuses(harness)
+    # Counted once: the report before streaming and the second bridge's are ignored
+    # (the recovery's update carries the inputs).
+    assert harness.wait_for(lambda: _inputs_values(harness).get("no_sync_reported") == "1", timeout=3.0), \
+        _inputs_values(harness)
+    before_20 = [st.message for t, st in harness.diag_statuses() if t < got[20][0] and "knee_flexion_r" in st.name]
+    assert any("no SYNC" in m for m in before_20), "the WARN was not said before instant 20 went out"
+    no_sync(40)                   # and this time no board samples: ERROR at the all-silent watch
+    assert harness.wait_for(lambda: all(lvl == b"\x02" and "all silent" in m and "no SYNC on the bus from stamp 1700000000.400 s" in m
+                                        for lvl, m in _joint_statuses(harness).values()), timeout=3.0), \
+        _joint_statuses(harness)
+
+
 def test_bad_parameters_refuse_to_start(harness):
     with pytest.raises(ParameterError, match="segments"):
         JointAngleNode(context=harness.context, parameter_overrides=[Parameter("segments", value=["pelvis", "hand"])])
