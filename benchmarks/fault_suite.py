@@ -450,7 +450,8 @@ def format_table(base, rows, total, run, codes, bag_notes, wall_s):
     overdue = max(c["sync_overdue"] for c in bc.values())
     late = max(c["sync_after_due"] for c in bc.values())
     out.append(f"The bridges' SYNC watch: {overdue} overdue SYNC(s) reported per bridge (the most of any bridge), "
-               f"{late} of them then came late (a false report: a status flap, no data lost).")
+               f"{late} of them then came late after all (the simulated master later than the SYNC wait: a WARN "
+               f"flap of every joint, no data lost).")
     out.append(f"Baseline (walking, no fault, {run.baseline[1] - run.baseline[0]:.0f} s): {base['msgs']} messages "
                f"({base['rate']:.0f}/s) at the controller, {100 * base['nan']:.2f} % with a normally valid joint NaN, "
                f"stale valid {base['stale']}, >10° off {base['far']}.")

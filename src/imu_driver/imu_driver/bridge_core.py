@@ -464,10 +464,10 @@ _OWED_MAX = 8                 # SYNCs a silent board can owe at once (older ones
 # this says so within a period or two). Twice the latest SYNC lateness of the last 30 s
 # plus a margin, at least half a period, at most one: a SYNC later than that is missing
 # (the boards would be sampling on the next one); one period for the first
-# _SYNC_WAIT_WARMUP_S of streaming, while the lateness is not known. A hardware timer's SYNC is late by the
-# bus and the host's receive path only; a simulated master is a Python thread, late by up
-# to several ms on a loaded host, so the memory is long (a false report costs the
-# consumers a status flap, not data: they keep waiting for the samples).
+# _SYNC_WAIT_WARMUP_S of streaming, while the lateness is not known. A hardware timer's
+# SYNC is late by the bus and the host's receive path only; a simulated master is a
+# Python thread, late by up to several ms on a loaded host, so the memory is long (a
+# false report costs the consumers a status flap, not data: they keep waiting).
 _SYNC_WAIT_LATENESS_FACTOR = 2.0
 _SYNC_WAIT_MARGIN_S = 0.0005
 _SYNC_WAIT_MIN_PERIODS = 0.5
@@ -816,9 +816,10 @@ class BoardStream:
         return due
 
     def missed(self, now_s: float):
-        """The :class:`MissedSample` s (a tuple) to report by ``now_s`` (s, host clock): every frame
-        received before ``now_s`` must have been handled (call it with a frame's receive
-        time after handling it, or with the time a receive found the queue empty)."""
+        """The :class:`MissedSample` s (a tuple) to report by ``now_s`` (s, host clock): the
+        board's misses and an overdue SYNC (``no_sync``). Every frame received before
+        ``now_s`` must have been handled (call it with a frame's receive time after handling
+        it, or with the time a receive found the queue empty)."""
         if self._owed:      # called per frame: nothing built while nothing is owed
             for k in [k for k, (_, due) in self._owed.items() if due <= now_s]:
                 del self._owed[k]

@@ -465,8 +465,8 @@ class JointAngleNode(Node):
         self._no_sync_from_ns = t_ns
         self._no_sync_reports += 1
         self._warn.warning("no_sync", lambda: (
-            f"{seg}'s bridge reports no SYNC on the bus at stamp {t_ns * 1e-9:.3f} s: no board samples, "
-            f"no joint angles until it returns"))
+            f"{seg}'s bridge reports the SYNC of stamp {t_ns * 1e-9:.3f} s overdue: no board sampled it "
+            f"(yet); {self._no_sync_reports} such reports so far"))
         text = (f"no SYNC on the bus from stamp {t_ns * 1e-9:.3f} s (reported by {seg}'s bridge): no board "
                 f"sampled; late, or ERROR once every segment is silent")
         for name in self._names:
