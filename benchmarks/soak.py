@@ -109,6 +109,12 @@ def main() -> int:
         growth = rows[-1]["p99"] - rows[0]["p99"]
         out.append(f"Latency p99 from the first to the last window: {rows[0]['p99']:.1f} -> {rows[-1]['p99']:.1f} ms "
                    f"({growth:+.1f} ms).")
+    sl = run.rp.sync_lateness_ms()
+    bc = run.rp.bridge_counters()
+    out.append(f"The simulated SYNC master's send lateness: p50 {sl[0]:.2f}, p99 {sl[1]:.2f}, max {sl[2]:.2f} ms; "
+               f"the bridges' SYNC watch reported {max(c['sync_overdue'] for c in bc.values())} overdue SYNCs per "
+               f"bridge (the most of any), {max(c['sync_after_due'] for c in bc.values())} of them late after all "
+               f"(a WARN flap of every joint each).")
     for n in notes:
         out.append(f"bag: {n}")
     out.extend(line + " (times after the rig started)." for line in run.clock.describe(run.t_start).split("\n"))

@@ -127,6 +127,22 @@ def _inputs_values(harness):
     return {kv.key: kv.value for kv in got[-1].values} if got else {}
 
 
+def _joint_statuses(harness):
+    """Latest (level, message) per joint. Called inside wait_for, which holds the harness
+    lock: reads the list directly (diag_statuses() would take the lock again)."""
+    return {st.name.split(": ", 1)[1]: (st.level, st.message) for _, arr in harness.diagnostics
+            for st in arr.status if st.name.startswith("joint_angle_node: ") and not st.name.endswith(": inputs")}
+
+
+def _send_right_leg(harness, k0, k1):
+    """Right-leg samples of instants ``k0..k1-1`` (``posture``), 10 ms apart."""
+    for k in range(k0, k1):
+        ori, _ = posture(k)
+        for seg in RIGHT_LEG_SEGMENTS:
+            harness.publish(seg, T0_NS + k * PERIOD_NS, ori[seg])
+        time.sleep(0.01)
+
+
 def _stream_200_hz(harness, k0, k1, foot_lag_ticks=0):
     """Right-leg samples ``k0..k1-1`` at 200 Hz in real time, in 2.5 ms ticks; each foot
     sample ``foot_lag_ticks`` ticks after the other segments' samples of its instant."""
@@ -199,34 +215,22 @@ def test_every_segment_silent_is_an_error_on_every_joint_then_clears(harness):
     # the all-silent watch says so on /diagnostics, and the joints recover when data return.
     start_right_leg(harness, deadline_s=0.03, diagnostics_period_s=30.0)
 
-    def joint_statuses():
-        # Latest status per joint. Called inside wait_for, which holds the harness lock:
-        # read the list directly (diag_statuses() would take the lock again).
-        return {st.name.split(": ", 1)[1]: (st.level, st.message) for _, arr in harness.diagnostics
-                for st in arr.status if st.name.startswith("joint_angle_node: ") and not st.name.endswith(": inputs")}
-
-    def send(k0, k1):
-        for k in range(k0, k1):
-            ori, _ = posture(k)
-            for seg in RIGHT_LEG_SEGMENTS:
-                harness.publish(seg, T0_NS + k * PERIOD_NS, ori[seg])
-            time.sleep(0.01)
-    send(0, 30)
+    _send_right_leg(harness, 0, 30)
     assert harness.wait_for(lambda: len(harness.joint_states) >= 30, timeout=5.0)
     t_stop = time.monotonic()
-    assert harness.wait_for(lambda: joint_statuses() and all(
-        level == b"\x02" and "all silent" in msg for level, msg in joint_statuses().values()), timeout=3.0), \
-        joint_statuses()
+    assert harness.wait_for(lambda: _joint_statuses(harness) and all(
+        level == b"\x02" and "all silent" in msg for level, msg in _joint_statuses(harness).values()), timeout=3.0), \
+        _joint_statuses(harness)
     t_report = next(t for t, st in harness.diag_statuses() if "all silent" in st.message)
     # One period (10 ms) + the 30 ms deadline after the last instant; generous for a loaded machine.
     assert t_report - t_stop < 0.5
     time.sleep(0.2)
     assert len(harness.received()) == 30, "no instant is invented while nothing arrives"
-    statuses = joint_statuses()
+    statuses = _joint_statuses(harness)
     assert "after stamp 1700000000.290 s" in statuses["knee_flexion_r"][1]
-    send(30, 40)
-    assert harness.wait_for(lambda: all(level == b"\x00" for level, _ in joint_statuses().values()), timeout=3.0), \
-        joint_statuses()
+    _send_right_leg(harness, 30, 40)
+    assert harness.wait_for(lambda: all(level == b"\x00" for level, _ in _joint_statuses(harness).values()), timeout=3.0), \
+        _joint_statuses(harness)
     # The first instant back waits for every segment (all were absent): not one alone.
     assert all(math.isfinite(p) for _, m in harness.received()[30:] for p in m.position)
 
@@ -281,10 +285,6 @@ def test_a_bridges_missed_sample_report_ends_the_wait_for_that_segment_at_once(h
     assert values["foot_r.missed_reported"] == "1" and values["foot_r.deadline_missed"] == "0"
 
 
-def _joint_statuses(harness):
-    """Latest (level, message) per joint (read inside wait_for: no harness lock)."""
-    return {st.name.split(": ", 1)[1]: (st.level, st.message) for _, arr in harness.diagnostics
-            for st in arr.status if st.name.startswith("joint_angle_node: ") and not st.name.endswith(": inputs")}
 
 
 def test_a_bridges_no_sync_report_is_every_joints_warning_at_once_and_a_late_sync_still_counts(harness):
@@ -306,16 +306,9 @@ def test_a_bridges_no_sync_report_is_every_joints_warning_at_once_and_a_late_syn
             ns_to_stamp(T0_NS + k * PERIOD_NS, report.stamp)
             pub.publish(report)
 
-    def send(k0, k1):
-        for k in range(k0, k1):
-            ori, _ = posture(k)
-            for seg in RIGHT_LEG_SEGMENTS:
-                harness.publish(seg, T0_NS + k * PERIOD_NS, ori[seg])
-            time.sleep(0.01)
-
     no_sync(0)                    # nothing streams yet: not a fault of the graph's
     time.sleep(0.1)
-    send(0, 20)
+    _send_right_leg(harness, 0, 20)
     assert harness.wait_for(lambda: len(harness.joint_states) >= 20, timeout=5.0)
     no_sync(20)
     assert harness.wait_for(lambda: all(lvl == b"\x01" and "no SYNC on the bus from stamp 1700000000.200 s" in m
@@ -323,7 +316,7 @@ def test_a_bridges_no_sync_report_is_every_joints_warning_at_once_and_a_late_syn
         _joint_statuses(harness)
     assert len(harness.joint_states) == 20, "the report published no instant"
     time.sleep(0.05)              # the late SYNC
-    send(20, 40)
+    _send_right_leg(harness, 20, 40)
     assert harness.wait_for(lambda: len(harness.joint_states) >= 40, timeout=5.0)
     got = harness.received()
     assert [stamp_to_ns(m.header.stamp) for _, m in got] == [T0_NS + k * PERIOD_NS for k in range(40)]
