@@ -34,8 +34,8 @@ from imu_driver.firmware import marcha_codec as codec
 from imu_driver.recording_watch import DEFAULT_RECORDER_NODES, OFF, WARN, RecordingWatch, node_fqn
 from imu_driver.imu_cdr import encode_imu
 from imu_driver.ros_common import (IMU_QOS, MISSED_SAMPLE_QOS, RECORDING_HEARTBEAT_QOS, DiagnosticsPublisher,
-                                   ParameterError,
-                                   SerializedPublisher, WarningThrottle, declare, refuse_read_only_changes, run_node)
+                                   ParameterError, SerializedPublisher, WarningThrottle, declare, ns_to_stamp,
+                                   refuse_read_only_changes, run_node)
 from imu_driver.sensor_calibration import CalibrationFileError, load_sensor_calibration
 
 # Counters whose increase within one diagnostics period makes the status WARN.
@@ -215,11 +215,12 @@ class CanBridgeNode(Node):
         self.create_timer(self.fault_check_period_s, self._watch_faults)
         self._stop = threading.Event()
         # The receive thread (never the executor): one per bus for the bridges of this process.
+        # It may deliver frames before attach_reader returns: _on_frame sees None until then.
         self._reader = None
         self._reader = canbus.attach_reader(self.interface, self.channel, self.bitrate, self.reopen_min_s,
                                             self.reopen_max_s, self._filters(), self._on_frame,
                                             self._on_bus_state, self._on_reader_error, shared=share_reader,
-                                            on_idle=self._on_reader_idle)
+                                            on_idle=self._report_missed)
         self.get_logger().info(
             f"board {self.board_id} -> {self.get_namespace().rstrip('/')}/{contract.TOPIC_IMU_RAW} "
             f"(frame {self.frame_id}) on {self.interface}:{self.channel} @ {self.bitrate} bit/s; expected "
@@ -289,13 +290,10 @@ class CanBridgeNode(Node):
         with self._lock:
             sample = self.stream.handle(msg.arbitration_id, msg.data, rx)
             events, self.stream.events = self.stream.events, []
-            # Every frame before this one was handled: SYNC windows closed by now are misses.
-            missed = self.stream.missed(rx)
-            window_end = self.stream.next_window_end_s()
         for kind, text in events:
             self._warn.warning(kind, text)
-        if missed:
-            self._publish_missed(missed)
+        # Every frame before this one was handled: SYNC windows closed by now are misses.
+        window_end = self._report_missed(rx)
         reader = self._reader
         if window_end is not None and reader is not None:
             reader.wake_by(window_end)
@@ -321,9 +319,10 @@ class CanBridgeNode(Node):
             if not self._stop.is_set() and self.context.ok():
                 self._warn.warning("publish", f"publish failed: {exc}")
 
-    def _on_reader_idle(self, now_s):
-        """The reader's thread, its queue empty at ``now_s``: report the samples whose SYNC
-        window closed; returns when the next one closes."""
+    def _report_missed(self, now_s):
+        """The reader's thread, every frame received before ``now_s`` handled (after a frame,
+        or its queue found empty): report the samples whose SYNC window closed and an
+        overdue SYNC; returns when the next window or wait ends."""
         with self._lock:
             missed = self.stream.missed(now_s)
             window_end = self.stream.next_window_end_s()
@@ -341,7 +340,7 @@ class CanBridgeNode(Node):
                                                       f"{self.stream.sync_window_s() * 1e3:.1f} ms of SYNC {m.index}"))
             ns = int(round(m.stamp_s * 1e9))
             header = Header(frame_id=contract.MISSED_NO_SYNC if m.no_sync else self.frame_id)
-            header.stamp.sec, header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+            ns_to_stamp(ns, header.stamp)
             if self._missed_trace is not None:
                 self._missed_trace.point(ns, time.time())
             try:

@@ -46,8 +46,8 @@ from imu_driver.contract import (MISSED_NO_SYNC, RIGHT_LEG_SEGMENTS, TOPIC_IMU, 
 from imu_driver.imu_cdr import (ORIENTATION, ORIENTATION_COVARIANCE, decode_imu, encode_joint_state,
                                 encode_string_sequence, imu_fields)
 from imu_driver.ros_common import (IMU_QOS, JOINT_ANGLES_QOS, MISSED_SAMPLE_QOS, DiagnosticsPublisher,
-                                   ParameterError,
-                                   SerializedPublisher, WarningThrottle, declare, refuse_read_only_changes, run_node)
+                                   ParameterError, SerializedPublisher, WarningThrottle, declare,
+                                   refuse_read_only_changes, run_node, stamp_to_ns)
 from imu_driver.rotations import xyzw_values_to_wxyz
 
 from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
@@ -417,7 +417,7 @@ class JointAngleNode(Node):
         """``seg``'s bridge reports the sample stamped ``msg.stamp`` missed (none within the
         SYNC window): the instants from that stamp on do not wait for ``seg`` until it
         sends again. Ignored if already known or the sample came after all."""
-        t_ns = msg.stamp.sec * 1_000_000_000 + msg.stamp.nanosec
+        t_ns = stamp_to_ns(msg.stamp)
         if self._missed_trace is not None:
             self._missed_trace.point(t_ns, time.time())
         if msg.frame_id == MISSED_NO_SYNC:
@@ -436,12 +436,8 @@ class JointAngleNode(Node):
             f"its joints are NaN until it returns"))
         # Its joints are NaN from that instant on: say so now, not once the instant's other
         # samples are in (they come through the fusion, a few ms behind this report).
-        text = "NaN: " + self._explain(f"segment {seg} missing", now)
-        for name, _kind, _side, _comp, prox, dist in self._layout:
-            if seg in (prox, dist) and self._joint_status[name][0] < DiagnosticsPublisher.ERROR:
-                self._joint_status[name] = (DiagnosticsPublisher.ERROR, text)
-                self._diag_changed.add(name)
-        self._publish_diag_if_dirty(now, force=True)
+        self._tell_at_once([name for name, _k, _s, _c, prox, dist in self._layout if seg in (prox, dist)],
+                           DiagnosticsPublisher.ERROR, "NaN: " + self._explain(f"segment {seg} missing", now), now)
         self._flush(now)
         self._arm_timer(now)
 
@@ -467,11 +463,16 @@ class JointAngleNode(Node):
         self._warn.warning("no_sync", lambda: (
             f"{seg}'s bridge reports the SYNC of stamp {t_ns * 1e-9:.3f} s overdue: no board sampled it "
             f"(yet); {self._no_sync_reports} such reports so far"))
-        text = (f"no SYNC on the bus from stamp {t_ns * 1e-9:.3f} s (reported by {seg}'s bridge): no board "
-                f"sampled; late, or ERROR once every segment is silent")
-        for name in self._names:
-            if self._joint_status[name][0] < DiagnosticsPublisher.WARN:
-                self._joint_status[name] = (DiagnosticsPublisher.WARN, text)
+        self._tell_at_once(self._names, DiagnosticsPublisher.WARN,
+                           f"no SYNC on the bus from stamp {t_ns * 1e-9:.3f} s (reported by {seg}'s bridge): no "
+                           f"board sampled; late, or ERROR once every segment is silent", now)
+
+    def _tell_at_once(self, joints, level: int, text: str, now: float) -> None:
+        """A report on ``joints``: each whose status is below ``level`` takes it, and
+        /diagnostics hears at once (before the instant it is about goes out)."""
+        for name in joints:
+            if self._joint_status[name][0] < level:
+                self._joint_status[name] = (level, text)
                 self._diag_changed.add(name)
         self._publish_diag_if_dirty(now, force=True)
 
