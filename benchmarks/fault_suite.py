@@ -166,6 +166,7 @@ class Run:
         self.repair = None
         self.events = []
         self.load = os.getloadavg()
+        self.host_ticks0, self.host_t0 = gh.host_cpu_ticks(), time.monotonic()
 
     # --- processes ------------------------------------------------------------------
     def fusion_cmd(self):
@@ -443,6 +444,10 @@ def format_table(base, rows, total, run, codes, bag_notes, wall_s):
                f"{wall_s:.0f} s wall; host load average {run.load[0]:.1f} at the start, {os.getloadavg()[0]:.1f} "
                f"at the end ({os.cpu_count()} cores, shared); simulated rig process at nice "
                f"{run.rp.nice if run.rp.nice is not None else 0}, the graph's processes at {a.graph_nice}.")
+    hl = gh.host_load(run.host_ticks0, gh.host_cpu_ticks(), time.monotonic() - run.host_t0)
+    if "host_busy" in hl:
+        out.append(f"The host over the run: {hl['host_busy']:.2f} of {os.cpu_count()} cores busy (every process, "
+                   f"this suite's too), {100 * hl['host_steal']:.1f} % of CPU time stolen by the hypervisor.")
     sl = run.rp.sync_lateness_ms()
     out.append(f"The simulated SYNC master's send lateness (a Python thread sharing the GIL with the bridges): "
                f"p50 {sl[0]:.2f}, p99 {sl[1]:.2f}, max {sl[2]:.2f} ms.")

@@ -64,6 +64,39 @@ def cpu_s(pid: int) -> float:
         return math.nan
 
 
+def host_cpu_ticks():
+    """The whole host's CPU time so far, from the first line of /proc/stat, in clock ticks:
+    ``(busy, steal, total)``, busy being user + nice + system + irq + softirq of every
+    process (ours too), steal the time the hypervisor ran someone else on this VM's CPUs.
+    ``None`` where /proc/stat is unreadable."""
+    try:
+        with open("/proc/stat") as fh:
+            v = [int(x) for x in fh.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    user, nice, system, idle, iowait, irq, softirq, steal = v + [0] * (8 - len(v))
+    busy = user + nice + system + irq + softirq
+    return busy, steal, busy + steal + idle + iowait
+
+
+def host_load(ticks0, ticks1, wall_s: float) -> dict:
+    """What the host did between two :func:`host_cpu_ticks` readings ``wall_s`` apart:
+    ``host_busy`` (cores busy, every process), ``host_steal`` (share of CPU time stolen by
+    the hypervisor) and ``load1`` (the 1-minute load average at the end). A benchmark
+    prints them beside its figures, so a slow run on a loaded host reads as such."""
+    out = {}
+    if ticks0 and ticks1 and wall_s > 0:
+        tck = os.sysconf("SC_CLK_TCK")
+        d_busy, d_steal, d_total = (b - a for a, b in zip(ticks0, ticks1))
+        out["host_busy"] = d_busy / tck / wall_s
+        out["host_steal"] = d_steal / d_total if d_total > 0 else math.nan
+    try:
+        out["load1"] = os.getloadavg()[0]
+    except OSError:
+        pass
+    return out
+
+
 # --------------------------------------------------------------------------- the rig
 
 def make_logged_rig_class():

@@ -42,7 +42,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from graph_harness import HostClockWatch, cpu_s as _child_cpu_s, rss_mb as _rss_mb  # noqa: E402
+from graph_harness import HostClockWatch, cpu_s as _child_cpu_s, host_cpu_ticks, host_load, rss_mb as _rss_mb  # noqa: E402
 
 
 CLOCK_NOTES = []   # host wall-clock steps seen while a configuration ran (HostClockWatch)
@@ -96,17 +96,20 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
     deadline = time.monotonic() + protocol_s + walk_s + 45.0
     t_cpu0 = None
     cpu0 = 0.0
+    host0 = None
     try:
         while time.monotonic() < deadline and all(p.poll() is None for p in procs):
             ex.spin_once(timeout_sec=0.02)
             if t_cpu0 is None and any(v for _, _, v in rx):
                 t_cpu0 = time.monotonic()
                 cpu0 = sum(_child_cpu_s(p.pid) for p in procs)
+                host0 = host_cpu_ticks()
             # The simulated session is over once angles stop (CPU is measured while walking).
             if t_cpu0 is not None and time.time() - rx[-1][0] > 1.5:
                 break
         t_cpu1 = time.monotonic()
         cpu1 = sum(_child_cpu_s(p.pid) for p in procs)
+        host1 = host_cpu_ticks()
         rss = sum(_rss_mb(p.pid) for p in procs)
     finally:
         for p in procs:
@@ -140,9 +143,16 @@ def run_config(n_imus: int, rate: float, mode: str, walk_s: float, channel: str,
     out = {"valid": len(valid), "expected": expected, "dropped": 1.0 - len(set(np.round(stamps / period))) / expected,
            "p50": float(np.percentile(lat_ms, 50)), "p99": float(np.percentile(lat_ms, 99)),
            "max": float(lat_ms.max()), "cpu": cpu, "rss": rss,
-           **_steady(stamps, lat_ms)}
+           **_steady(stamps, lat_ms),
+           **(host_load(host0, host1, t_cpu1 - t_cpu0) if t_cpu0 is not None else {})}
+    # The instants between the first and the last valid one that did not arrive valid.
+    s0 = stamps.min()
+    got = set(np.rint((stamps - s0) / period).astype(np.int64).tolist())
+    dropped_s = s0 + np.array([k for k in range(max(got) + 1) if k not in got], dtype=float) * period
     try:
         out.update(_traced(trace_dir, period, stamps.min(), stamps.max()))
+        out["drop_causes"] = _drop_causes(trace_dir, period, dropped_s, n_imus)
+        out["drop_causes"]["after_first_valid_s"] = [round(float(t - s0), 2) for t in dropped_s[:10]]
     finally:
         shutil.rmtree(trace_dir, ignore_errors=True)
     return out
@@ -178,6 +188,30 @@ def _traced(trace_dir, period, first_valid_s, last_valid_s):
     return out
 
 
+def _drop_causes(trace_dir, period, dropped_s, n_imus) -> dict:
+    """Why each dropped instant (stamps ``dropped_s``, s) was dropped, from the trace points:
+    ``not_sent`` (fewer than ``n_imus`` bridges traced a sample of that stamp: the simulated
+    boards or the bus lost it), ``reported_missed`` (a bridge reported that stamp missed or
+    its SYNC overdue: its frames came after the SYNC window), ``late`` (every sample reached
+    a bridge and none was reported: the joint-angle node's deadline passed first)."""
+    from imu_driver import latency_trace
+    causes = {"not_sent": 0, "reported_missed": 0, "late": 0}
+    if not len(dropped_s):
+        return causes
+    tr = latency_trace.load(trace_dir)
+    half = 0.5 * period
+
+    def near(kind):
+        parts = [s for s, _, _ in tr[kind]]
+        ns = np.sort(np.concatenate(parts)) * 1e-9 if parts else np.zeros(0)
+        return lambda t: int(np.searchsorted(ns, t + half) - np.searchsorted(ns, t - half))
+
+    bridged, reported = near("bridge_in"), near("missed_out")
+    for t in dropped_s:
+        causes["not_sent" if bridged(t) < n_imus else "reported_missed" if reported(t) else "late"] += 1
+    return causes
+
+
 def _steady(stamps, lat_ms):
     """Latency from WARM_UP_S after the first valid instant on (the graph streaming), and the
     largest one before: the first instants after the calibration is accepted carry what
@@ -198,7 +232,8 @@ def _table(rows) -> str:
     head = (f"{'':23s}| {'bridge → out, ms':^27s} | {'sample → controller, ms':^27s} |\n"
             f"{'IMUs':>4s} {'rate Hz':>7s} {'mode':>9s} | {'p50':>6s} {'p99':>6s} {'max':>6s} {'st.p99':>6s} | "
             f"{'p50':>6s} {'p99':>6s} {'max':>6s} {'st.p99':>6s} | {'warm-up':>7s} {'dropped':>8s} "
-            f"{'CPU cores':>9s} {'RSS MB':>7s} {'valid':>6s} | {'spread p99':>10s} {'p99.9':>6s} {'max':>6s}")
+            f"{'CPU cores':>9s} {'RSS MB':>7s} {'valid':>6s} | {'spread p99':>10s} {'p99.9':>6s} {'max':>6s} | "
+            f"{'host busy':>9s} {'steal':>6s} {'load':>5s}")
     lines = [head]
     for n, rate, mode, r in rows:
         if "p50" not in r:
@@ -207,7 +242,15 @@ def _table(rows) -> str:
         lines.append(f"{n:4d} {rate:7g} {mode:>9s} | {f(r, 'bridge_p50')} {f(r, 'bridge_p99')} {f(r, 'bridge_max')} "
                      f"{f(r, 'bridge_p99_steady')} | {f(r, 'p50')} {f(r, 'p99')} {f(r, 'max')} {f(r, 'p99_steady')} | "
                      f"{f(r, 'max_warm_up', 7)} {100 * r['dropped']:7.2f}% {r['cpu']:9.2f} {r['rss']:7.0f} {r['valid']:6d} | "
-                     f"{f(r, 'spread_p99', 10)} {f(r, 'spread_p999')} {f(r, 'spread_max')}")
+                     f"{f(r, 'spread_p99', 10)} {f(r, 'spread_p999')} {f(r, 'spread_max')} | "
+                     f"{r.get('host_busy', math.nan):9.2f} {100 * r.get('host_steal', math.nan):5.1f}% "
+                     f"{r.get('load1', math.nan):5.2f}")
+        causes = r.get("drop_causes") or {}
+        if causes.get("not_sent", 0) + causes.get("reported_missed", 0) + causes.get("late", 0):
+            lines.append(f"{'':23s}  dropped instants: {causes['not_sent']} not sent by every board, "
+                         f"{causes['reported_missed']} reported missed by a bridge (frames after the SYNC "
+                         f"window), {causes['late']} past the joint-angle node's deadline; "
+                         f"s after the first valid one: {causes['after_first_valid_s']}")
     return "\n".join(lines)
 
 
@@ -244,7 +287,8 @@ def main() -> int:
           "instant; warm-up: the largest sample → controller latency before it (the instants that queued "
           "while the calibration was accepted and every EKF resolved its heading offset). spread (steady, ms): "
           "from the first to the last sample of an instant every segment delivered arriving at "
-          "joint_angle_node, what its deadline_s has to cover.")
+          "joint_angle_node, what its deadline_s has to cover. host (while walking): cores busy on the whole "
+          "host (every process), CPU time stolen by the hypervisor, 1-minute load average.")
     for note in CLOCK_NOTES:
         print(note)
     return 0

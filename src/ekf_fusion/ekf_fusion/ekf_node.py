@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 import time
 
 import numpy as np
@@ -99,7 +100,11 @@ class EkfNode(Node):
             Imu, contract.TOPIC_IMU, IMU_QOS, event_callbacks=PublisherEventCallbacks(matched=self._on_matched)))
         self._dds_readers = self.pub.get_subscription_count()
         self._frame_id = self.segment.encode()   # imu/data's header.frame_id: the segment frame
-        self.create_subscription(Imu, contract.TOPIC_IMU_RAW, self._on_imu, IMU_QOS, raw=True)
+        # One lock around the filter's state: composed with the bridges (take_local_raw_input)
+        # the samples come in the bus receive thread, the calibration and diagnostics on the
+        # executor. Uncontended it costs ~0.1 µs per sample.
+        self._lock = threading.Lock()
+        self._raw_sub = self.create_subscription(Imu, contract.TOPIC_IMU_RAW, self._on_imu, IMU_QOS, raw=True)
         self.create_subscription(TransformStamped, contract.TOPIC_CALIBRATION, self._on_calibration,
                                  CALIBRATION_QOS)
         self.diagnostics = DiagnosticsPublisher(self, contract.imu_frame(self.segment), diagnostics_period_s)
@@ -114,6 +119,10 @@ class EkfNode(Node):
 
     # -- callbacks ----------------------------------------------------------------------
     def _on_calibration(self, msg: TransformStamped) -> None:
+        with self._lock:
+            self._take_calibration(msg)
+
+    def _take_calibration(self, msg: TransformStamped) -> None:
         expected_child = contract.imu_frame(self.segment)
         problem = ""
         if msg.header.frame_id != self.segment or msg.child_frame_id != expected_child:
@@ -154,12 +163,30 @@ class EkfNode(Node):
         # The per-sample path: the raw subscription's CDR bytes read by imu_cdr (rclpy's
         # deserialisation costs ten times more), plain floats end to end, one kernel call
         # (ekf_fusion.filter), one reused output message, covariances rebuilt only on change.
-        # Wall-clock reception time for the silence check: monotonic_ns costs ~0.1 µs, the
-        # node clock's now() ~6 µs per message.
-        self._last_rx_ns = time.monotonic_ns()
         fields = decode_imu(data)
         if fields is None:  # an encoding imu_cdr does not read: rclpy's deserialiser
             fields = imu_fields(deserialize_message(data, Imu))
+        self._on_fields(fields)
+
+    def take_local_raw_input(self):
+        """Composition with this segment's bridge in one process (``validation.graph``): stop
+        taking ``imu/data_raw`` over DDS and return ``deliver(fields)`` for
+        :meth:`imu_driver.can_bridge_node.CanBridgeNode.add_local_listener`. It runs the
+        filter in the caller's thread (the bus receive thread), under this node's lock."""
+        if self._raw_sub is not None:
+            self.destroy_subscription(self._raw_sub)
+            self._raw_sub = None
+        return self._on_fields
+
+    def _on_fields(self, fields) -> None:
+        """One ``imu/data_raw`` sample as :func:`imu_driver.imu_cdr.decode_imu` fields."""
+        with self._lock:
+            self._filter_sample(fields)
+
+    def _filter_sample(self, fields) -> None:
+        # Wall-clock reception time for the silence check: monotonic_ns costs ~0.1 µs, the
+        # node clock's now() ~6 µs per message.
+        self._last_rx_ns = time.monotonic_ns()
         sec, nanosec, _, v = fields
         t_s = (sec * 1_000_000_000 + nanosec) * 1e-9  # stamp_to_ns(stamp) * 1e-9
         gx, gy, gz = v[ANGULAR_VELOCITY]
@@ -223,9 +250,11 @@ class EkfNode(Node):
 
     def add_local_listener(self, deliver) -> None:
         """Composition in one process (``validation.graph``): ``deliver(fields)`` gets every
-        ``imu/data`` sample, as :func:`imu_driver.imu_cdr.decode_imu` fields, in the executor
-        thread right after it is computed, without a DDS round trip; ``imu/data`` is still
-        published whenever a DDS subscriber (recorder, another process) listens."""
+        ``imu/data`` sample, as :func:`imu_driver.imu_cdr.decode_imu` fields, right after it
+        is computed, in the thread that brought the raw sample (the executor, or the bus
+        receive thread with :meth:`take_local_raw_input`) and under this node's lock, without a
+        DDS round trip; ``imu/data`` is still published whenever a DDS subscriber (recorder,
+        another process) listens."""
         self._local_listeners.append(deliver)
 
     def _rotated_covariance_cached(self, cov, r: np.ndarray) -> tuple:
@@ -249,6 +278,10 @@ class EkfNode(Node):
 
     # -- diagnostics --------------------------------------------------------------------
     def _diagnose(self):
+        with self._lock:
+            return self._diagnose_locked()
+
+    def _diagnose_locked(self):
         self._dds_readers = self.pub.get_subscription_count()   # in case a matched event was missed
         counts = self.ekf.counts
         rate = 0.0

@@ -206,6 +206,10 @@ class CanBridgeNode(Node):
                 String, contract.TOPIC_RECORDING, self._on_heartbeat, RECORDING_HEARTBEAT_QOS,
                 event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_heartbeat_liveliness))
         self._frame_id_bytes = self.frame_id.encode()
+        # In-process consumers of imu/data_raw (add_local_listener), called in the receive thread.
+        self._local_listeners = []
+        self.local_delivery_errors = 0
+        self._prev_local_errors = 0
         self.missed_pub = self.create_publisher(Header, contract.TOPIC_IMU_MISSED, MISSED_SAMPLE_QOS)
         self._latency_trace = latency_trace.from_environment("bridge_in", self.get_fully_qualified_name())
         self._missed_trace = latency_trace.from_environment("missed_out", self.get_fully_qualified_name())
@@ -313,11 +317,31 @@ class CanBridgeNode(Node):
         # thread may still run, and every sample a subscriber got must be in it.
         if self._latency_trace is not None:
             self._latency_trace.point(ns, sample.first_rx_s)
+        sec, nanosec = divmod(ns, 1_000_000_000)
+        for deliver in self._local_listeners:
+            try:
+                deliver((sec, nanosec, self._frame_id_bytes, values))
+            except Exception as exc:  # noqa: BLE001 - a consumer's bug must not cost the raw stream
+                with self._lock:
+                    self.local_delivery_errors += 1
+                self._warn.warning("local_delivery", f"in-process consumer of {contract.TOPIC_IMU_RAW} "
+                                                     f"failed: {type(exc).__name__}: {exc}")
         try:
-            self.raw_pub.publish(encode_imu(ns // 1_000_000_000, ns % 1_000_000_000, self._frame_id_bytes, values))
+            self.raw_pub.publish(encode_imu(sec, nanosec, self._frame_id_bytes, values))
         except Exception as exc:  # noqa: BLE001 - context shutting down while the thread runs
             if not self._stop.is_set() and self.context.ok():
                 self._warn.warning("publish", f"publish failed: {exc}")
+
+    def add_local_listener(self, deliver) -> None:
+        """Composition in one process (``validation.graph``): ``deliver(fields)`` gets every
+        ``imu/data_raw`` sample as :func:`imu_driver.imu_cdr.decode_imu` fields ``(sec,
+        nanosec, frame_id bytes, values)``, in the bus receive thread, just before it is
+        published. It must be thread-safe against the consumer's executor callbacks
+        (:meth:`ekf_fusion.ekf_node.EkfNode.take_local_raw_input` is). ``imu/data_raw`` is
+        still published over DDS (calibration node, recorder). An exception it raises is
+        counted (``local_delivery_errors``, an ERROR in this bridge's status) and the sample
+        still published."""
+        self._local_listeners.append(deliver)
 
     def _report_missed(self, now_s):
         """The reader's thread, every frame received before ``now_s`` handled (after a frame,
@@ -450,6 +474,11 @@ class CanBridgeNode(Node):
                 "sync_window_ms": f"{st.sync_window_s() * 1e3:.2f}",
                 "sync_wait_ms": f"{st.sync_wait_s() * 1e3:.2f}",
             }
+            if self._local_listeners:
+                values["local_consumers"] = len(self._local_listeners)
+                values["local_delivery_errors"] = self.local_delivery_errors
+            local_errors = self.local_delivery_errors - self._prev_local_errors
+            self._prev_local_errors = self.local_delivery_errors
             hb = st.last_heartbeat_s
             drift_problem = st.clock.drift_problem()
             new_error_frames = self.error_frames - self._prev_error_frames
@@ -466,6 +495,9 @@ class CanBridgeNode(Node):
         for k in COUNTER_NAMES:
             values[k] = c[k]
         problems_err, problems_warn = [], []
+        if local_errors:
+            problems_err.append(f"{local_errors} sample(s) since the last report not handed to an in-process "
+                                "consumer (its error is logged)")
         if bus_state != "up":
             problems_err.append(f"bus {bus_state}: {bus_error}")
         if hb is None or now_w - hb > self.heartbeat_timeout_s:

@@ -242,7 +242,9 @@ EXECUTOR_ENV = "MARCHA_EXECUTOR"
 
 
 def make_executor(context=None, kind: str | None = None):
-    """The executor every marcha process spins: one thread, so callbacks never race.
+    """The executor every marcha process spins: one thread. (In a composed graph the bus
+    receive thread also runs the EKF and joint-angle nodes' sample path, under those nodes'
+    locks: ``validation.graph``, ``CanBridgeNode.add_local_listener``.)
 
     ``kind`` (default: environment variable ``MARCHA_EXECUTOR``, else ``events``):
 
@@ -253,19 +255,28 @@ def make_executor(context=None, kind: str | None = None):
     * ``single``: ``rclpy.executors.SingleThreadedExecutor`` (also the fallback, with a
       warning, where the rclpy installed has no EventsExecutor).
     """
+    if executor_kind(kind, warn=True) == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor(context=context)
+
+
+def executor_kind(kind: str | None = None, warn: bool = False) -> str:
+    """The executor :func:`make_executor` builds for ``kind``: ``events`` or ``single``
+    (``single`` where this rclpy has no EventsExecutor; ``warn`` says so on stderr)."""
     kind = kind or os.environ.get(EXECUTOR_ENV, "") or "events"
     if kind not in EXECUTOR_KINDS:
         raise ParameterError(f"executor '{kind}' ({EXECUTOR_ENV}) is not one of {', '.join(EXECUTOR_KINDS)}")
     if kind == "events":
         try:
-            from rclpy.experimental import EventsExecutor
+            from rclpy.experimental import EventsExecutor  # noqa: F401
         except ImportError:
-            print("warning: this rclpy has no rclpy.experimental.EventsExecutor; "
-                  "using SingleThreadedExecutor", file=sys.stderr)
-        else:
-            return EventsExecutor(context=context)
-    from rclpy.executors import SingleThreadedExecutor
-    return SingleThreadedExecutor(context=context)
+            if warn:
+                print("warning: this rclpy has no rclpy.experimental.EventsExecutor; "
+                      "using SingleThreadedExecutor", file=sys.stderr)
+            return "single"
+    return kind
 
 
 def prepare_for_streaming() -> None:

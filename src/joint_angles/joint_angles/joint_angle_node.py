@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 import time
 from collections import deque
 
@@ -118,6 +119,10 @@ class JointAngleNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__("joint_angle_node", **kwargs)
+        # Every callback runs under this lock: composed with the EKFs and bridges
+        # (validation.graph) the samples come in the bus receive thread, the missed-sample
+        # reports, timers, diagnostics and parameter changes on the executor.
+        self._lock = threading.RLock()
         segments = declare(self, "segments", list(RIGHT_LEG_SEGMENTS),
                            "Worn segments (contract names); joints whose two segments are listed are "
                            "published. The first listed present segment stamps each instant.",
@@ -164,7 +169,7 @@ class JointAngleNode(Node):
             raise ParameterError(f"parameter 'segments': {exc}") from None
         refuse_read_only_changes(self, ["segments", "sync_tolerance_s", "orientation_sigma_deg",
                                         "heading_correction", "diagnostics_period_s"])
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_on_set_parameters_callback(self._serialized(self._on_set_parameters))
 
         self._segments = tuple(segments)
         self._n_segments = len(self._segments)
@@ -197,29 +202,30 @@ class JointAngleNode(Node):
         # The bridges' missed-sample reports: a silent board's joints go NaN at the end of
         # its SYNC window (~half a sample period) instead of at the deadline.
         self._missed_subs = [self.create_subscription(
-            Header, f"{seg}/{TOPIC_IMU_MISSED}", lambda msg, seg=seg: self._on_missed(msg, seg),
+            Header, f"{seg}/{TOPIC_IMU_MISSED}", self._serialized(lambda msg, seg=seg: self._on_missed(msg, seg)),
             MISSED_SAMPLE_QOS, event_callbacks=SubscriptionEventCallbacks(
                 incompatible_qos=lambda e: self._on_incompatible_qos(e, TOPIC_IMU_MISSED),
                 use_default_callbacks=False))
             for seg in self._segments]
         self._diag = DiagnosticsPublisher(self, hardware_id="joint_angles", period_s=diag_period)
         for name in self._names:
-            self._diag.add_task(name, lambda name=name: self._joint_diag(name))
-        self._diag.add_task("inputs", self._inputs_diag)
+            self._diag.add_task(name, self._serialized(lambda name=name: self._joint_diag(name)))
+        self._diag.add_task("inputs", self._serialized(self._inputs_diag))
         # One timer, set to the next thing due: the oldest pending instant's deadline (or
         # its grace), else a held-back /diagnostics update; cancelled when nothing is due
         # (each executor wake-up costs more than a sample's whole processing). On the
         # steady clock: deadlines are wall-time intervals, a system clock step or a
         # replay's /clock must not move them.
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._timer = self.create_timer(self._deadline_s, self._on_deadline, clock=self._steady, autostart=False)
+        self._timer = self.create_timer(self._deadline_s, self._serialized(self._on_deadline), clock=self._steady,
+                                        autostart=False)
         self._timer_due = None   # monotonic s it fires at; None: cancelled; -1: just fired
         # Every segment silent at once (the SYNC master gone, the bus down, all bridges
         # dead): no instant opens, so no deadline can expire. This one-shot watch, re-armed
         # by each published instant, fires one period + one deadline after the last one.
         self._silence_s = self._silence_after_s()
-        self._silence_timer = self.create_timer(self._silence_s, self._on_all_silent, clock=self._steady,
-                                                autostart=False)
+        self._silence_timer = self.create_timer(self._silence_s, self._serialized(self._on_all_silent),
+                                                clock=self._steady, autostart=False)
         self._all_silent = False
         # A bridge reported the SYNC of this stamp overdue (no board sampled): every joint's
         # WARN until a sample of that stamp or later comes; and how often that happened.
@@ -229,7 +235,7 @@ class JointAngleNode(Node):
         # all waited for again, so the first instant back is not published with one segment.
         self._absent_by_silence = False
         # The deadline and the all-silent watch follow the measured sample period.
-        self.create_timer(_TIMING_UPDATE_S, self._on_timing_tick, clock=self._steady)
+        self.create_timer(_TIMING_UPDATE_S, self._serialized(self._on_timing_tick), clock=self._steady)
         deadline = (f"{self._deadline_s * 1e3:.1f} ms" if self._deadline_param else
                     f"automatic ({_AUTO_DEADLINE_PERIODS:g} sample periods or {_AUTO_DEADLINE_SPREADS:g} x the "
                     f"arrival spread, {_AUTO_DEADLINE_MIN_S * 1e3:g}-{_AUTO_DEADLINE_MAX_S * 1e3:g} ms; "
@@ -361,7 +367,21 @@ class JointAngleNode(Node):
         return lambda fields: self._on_fields(fields, seg)
 
     def _on_fields(self, fields, seg: str) -> None:
-        """One ``imu/data`` sample as :func:`imu_driver.imu_cdr.decode_imu` fields."""
+        """One ``imu/data`` sample as :func:`imu_driver.imu_cdr.decode_imu` fields, from the
+        subscription or an in-process EKF, in whichever thread brought it."""
+        with self._lock:
+            self._take_sample(fields, seg)
+
+    def _serialized(self, callback):
+        """``callback`` run under the node's lock (see ``_lock``)."""
+        lock = self._lock
+
+        def run(*args):
+            with lock:
+                return callback(*args)
+        return run
+
+    def _take_sample(self, fields, seg: str) -> None:
         now = time.monotonic()
         st = self._state[seg]
         st.received += 1

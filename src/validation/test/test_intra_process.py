@@ -109,3 +109,97 @@ def test_local_delivery_gives_the_dds_path_angles(ctx):
     # The hip really moved (the comparison is not of constants).
     flex = [out["local"][k][0] for k in valid]
     assert max(flex) - min(flex) > math.radians(40.0)
+
+
+def test_bridges_hand_over_raw_samples_in_their_receive_thread_with_the_dds_paths_output():
+    """``validation.graph`` with the EventsExecutor: each bridge hands its samples to its
+    EKF in the bus receive thread (``CanBridgeNode.add_local_listener`` /
+    ``EkfNode.take_local_raw_input``). A second EKF per segment, subscribed to
+    ``imu/data_raw`` over DDS as in another process, must publish the same orientations
+    bit for bit; the handed-over EKF must no longer take ``imu/data_raw`` over DDS; a
+    consumer that raises is counted and reported without costing the raw stream."""
+    import uuid
+
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from imu_driver.can_bridge_node import CanBridgeNode
+    from imu_driver.ros_common import DIAGNOSTICS_QOS, executor_kind, make_executor
+    from imu_driver.simulated_rig import SimulatedRig, synthetic_source
+    from imu_driver.testing import latest_status
+
+    if executor_kind("events") != "events":
+        pytest.skip("this rclpy has no EventsExecutor: validation.graph keeps imu/data_raw on DDS then")
+    context = rclpy.context.Context()
+    rclpy.init(context=context)
+    channel = f"handover-{uuid.uuid4().hex[:8]}"
+    boards = {s: i + 1 for i, s in enumerate(SEGS)}
+    nodes = []
+    executor = make_executor(context, "events")
+    try:
+        bridges = {s: CanBridgeNode(namespace=f"/{s}", context=context, parameter_overrides=[
+            Parameter("board_id", value=b), Parameter("interface", value="virtual"),
+            Parameter("channel", value=channel), Parameter("diagnostics_period_s", value=0.5),
+            Parameter("compensate_filter_delay", value=False)]) for s, b in boards.items()}
+        local = {s: EkfNode(context=context, namespace=f"/{s}") for s in SEGS}
+        dds = {s: EkfNode(context=context, namespace=f"/{s}", cli_args=[
+            "--ros-args", "-r", "__node:=ekf_dds", "-r", "imu/data:=imu/data_dds"]) for s in SEGS}
+        for s in SEGS:
+            bridges[s].add_local_listener(local[s].take_local_raw_input())
+
+        def broken(fields):
+            raise ValueError("consumer bug")
+        bridges["thigh_r"].add_local_listener(broken)
+        probe = Node("handover_probe", context=context)
+        out = {(s, k): {} for s in SEGS for k in ("local", "dds")}
+        for s in SEGS:
+            for key, topic in (("local", "imu/data"), ("dds", "imu/data_dds")):
+                probe.create_subscription(Imu, f"/{s}/{topic}", lambda m, s=s, key=key: out[(s, key)].__setitem__(
+                    (m.header.stamp.sec, m.header.stamp.nanosec),
+                    (m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w)), IMU_QOS)
+        diags = []
+        probe.create_subscription(DiagnosticArray, "/diagnostics", diags.append, DIAGNOSTICS_QOS)
+        cal = {s: probe.create_publisher(TransformStamped, f"/{s}/calibration", CALIBRATION_QOS) for s in SEGS}
+        nodes = [*bridges.values(), *local.values(), *dds.values(), probe]
+        for n in nodes:
+            executor.add_node(n)
+        # Only the DDS EKF takes imu/data_raw over DDS; wait for its match before the boards start.
+        assert spin_until(executor, lambda: all(
+            bridges[s].count_subscribers(f"/{s}/imu/data_raw") == 1 and local[s].pub.get_subscription_count() >= 1
+            and dds[s].pub.get_subscription_count() >= 1 for s in SEGS), 10.0)
+        spin_until(executor, lambda: False, 1.0)
+        rig = SimulatedRig(synthetic_source(SEGS, RATE, 5.0), boards, channel=channel, start_delay_s=0.3)
+        rig.start()
+        try:
+            # The calibration names a reference instant 1 s into the stream, in its stamps.
+            for s in SEGS:
+                msg = TransformStamped()
+                ns_to_stamp(int((rig.t0_s + 1.0) * 1e9), msg.header.stamp)
+                msg.header.frame_id, msg.child_frame_id = s, f"{s}_imu"
+                msg.transform.rotation.w = 1.0
+                cal[s].publish(msg)
+            assert spin_until(executor, lambda: rig.finished.is_set() and all(
+                len(v) >= 250 for v in out.values()), 20.0), {k: len(v) for k, v in out.items()}
+            spin_until(executor, lambda: False, 1.2)   # the bridges' next diagnostics
+        finally:
+            rig.stop()
+        errors = bridges["thigh_r"].local_delivery_errors
+        st, values = latest_status(diags, "thigh_r/can_bridge: thigh_r imu")
+    finally:
+        for n in nodes:
+            executor.remove_node(n)
+            n.destroy_node()
+        executor.shutdown()
+        context.try_shutdown()
+    for s in SEGS:
+        a, b = out[(s, "local")], out[(s, "dds")]
+        common = sorted(set(a) & set(b))
+        assert len(common) >= 250, (s, len(common))
+        assert all(a[k] == b[k] for k in common), s
+        # The orientation really changed (the synthetic gyro turns the sensor).
+        assert np.ptp(np.array([a[k] for k in common]), axis=0).max() > 0.05, s
+    assert errors >= 450, errors          # every thigh sample, and each one still published
+    assert st is not None and int(values["local_delivery_errors"]) == errors
+    # While the boards streamed, the bridge's status was an ERROR naming the failed hand-over.
+    told = [x for arr in diags for x in arr.status
+            if x.name == "thigh_r/can_bridge: thigh_r imu" and "not handed to an in-process consumer" in x.message]
+    assert told and all(x.level == bytes([2]) for x in told), [x.message for x in told]

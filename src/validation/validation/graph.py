@@ -97,6 +97,7 @@ def build_graph(cfg: GraphConfig, context=None) -> dict:
     from calibration.calibration_node import CalibrationNode
     from ekf_fusion.ekf_node import EkfNode
     from imu_driver.can_bridge_node import CanBridgeNode
+    from imu_driver.ros_common import executor_kind
     from joint_angles.joint_angle_node import JointAngleNode
 
     def P(name, value):
@@ -129,6 +130,15 @@ def build_graph(cfg: GraphConfig, context=None) -> dict:
         ja = nodes["joint_angle_node"]
         for seg in segs:
             nodes[f"{seg}/ekf_node"].add_local_listener(ja.take_local_input(seg))
+    if cfg.intra_process and "rig" in cfg.stages and "ekf" in cfg.stages and executor_kind() == "events":
+        # The bridges hand each sample to their EKF in the bus receive thread: the filter,
+        # and with it the joint-angle node, runs as soon as the sample is complete, with no
+        # DDS take or executor wake-up per sample (7 of them per instant cost ~0.6 ms of the
+        # one executor thread). The joint-angle node re-arms its deadline timer from that
+        # thread, which the EventsExecutor's own timer thread follows; a SingleThreadedExecutor
+        # blocked in rcl_wait would not, so with it the samples keep coming over DDS.
+        for seg in segs:
+            nodes[f"{seg}/can_bridge"].add_local_listener(nodes[f"{seg}/ekf_node"].take_local_raw_input())
     if cfg.record and "record" in cfg.stages:
         from validation.record import RecorderNode
         rec_over = [P("output", cfg.record), P("segments", segs), P("board_ids", ids),
@@ -151,11 +161,16 @@ def build_graph(cfg: GraphConfig, context=None) -> dict:
 
 
 def shutdown_graph(nodes: dict) -> None:
-    """Close the recorder first (so the bag is complete), then destroy every node."""
+    """Close the recorder first (so the bag is complete), then destroy every node: the
+    simulated boards and the bridges before the rest, so that no sample handed over in the
+    receive thread reaches a node already destroyed."""
     rec = nodes.get("record")
     if rec is not None and hasattr(rec, "close"):
         rec.close()
-    for node in reversed(list(nodes.values())):
+    order = list(reversed(list(nodes.values())))
+    inputs = ([nodes["pyboard_sim"]] if "pyboard_sim" in nodes else []) + [
+        n for k, n in nodes.items() if k.endswith("/can_bridge")]
+    for node in inputs + [n for n in order if all(n is not m for m in inputs)]:
         node.destroy_node()
 
 
