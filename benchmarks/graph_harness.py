@@ -188,11 +188,10 @@ class RigProcess:
     def __init__(self, segments, rate_hz: float, walk_s: float, seed: int, channel: str, workdir: str,
                  compensate_filter_delay: bool = True, bridge_log_level: str = "warn", rig_nice=RIG_NICE):
         import rclpy
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.parameter import Parameter
 
         from imu_driver.can_bridge_node import CanBridgeNode
-        from imu_driver.ros_common import prepare_for_streaming
+        from imu_driver.ros_common import make_executor, prepare_for_streaming
         from imu_driver.simulated_rig import session_source
         from validation.demo import calibrate_simulated_boards
         from validation.graph import DEFAULT_BOARD_IDS
@@ -226,7 +225,10 @@ class RigProcess:
                     Parameter("sensor_calibration_file", value=os.path.join(self.cal_dir, f"board_{bid}.yaml")),
                     Parameter("compensate_filter_delay", value=bool(compensate_filter_delay))]
             self.nodes[seg] = CanBridgeNode(namespace=f"/{seg}", parameter_overrides=over, context=self.ctx)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
+        # The executor a rig process of the product spins (validation.graph --stages rig):
+        # rclpy's SingleThreadedExecutor rebuilds its wait set in Python on every timer
+        # wake-up, holding the GIL the bus reader and the simulated boards wait for.
+        self.executor = make_executor(context=self.ctx)
         for n in self.nodes.values():
             self.executor.add_node(n)
         self._spin = threading.Thread(target=self._spin_loop, name="rig-executor", daemon=True)
