@@ -118,6 +118,7 @@ def test_bridges_hand_over_raw_samples_in_their_receive_thread_with_the_dds_path
     ``imu/data_raw`` over DDS as in another process, must publish the same orientations
     bit for bit; the handed-over EKF must no longer take ``imu/data_raw`` over DDS; a
     consumer that raises is counted and reported without costing the raw stream."""
+    import time
     import uuid
 
     from diagnostic_msgs.msg import DiagnosticArray
@@ -167,16 +168,21 @@ def test_bridges_hand_over_raw_samples_in_their_receive_thread_with_the_dds_path
             bridges[s].count_subscribers(f"/{s}/imu/data_raw") == 1 and local[s].pub.get_subscription_count() >= 1
             and dds[s].pub.get_subscription_count() >= 1 for s in SEGS), 10.0)
         spin_until(executor, lambda: False, 1.0)
-        rig = SimulatedRig(synthetic_source(SEGS, RATE, 5.0), boards, channel=channel, start_delay_s=0.3)
+        rig = SimulatedRig(synthetic_source(SEGS, RATE, 5.0), boards, channel=channel, start_delay_s=1.5)
         rig.start()
         try:
             # The calibration names a reference instant 1 s into the stream, in its stamps.
+            # Both EKFs of a segment must have it before the first sample: one that got it
+            # later would resolve its heading offset on another sample.
             for s in SEGS:
                 msg = TransformStamped()
                 ns_to_stamp(int((rig.t0_s + 1.0) * 1e9), msg.header.stamp)
                 msg.header.frame_id, msg.child_frame_id = s, f"{s}_imu"
                 msg.transform.rotation.w = 1.0
                 cal[s].publish(msg)
+            assert spin_until(executor, lambda: all(
+                n.frame is not None for n in (*local.values(), *dds.values())), 5.0)
+            assert time.time() < rig.t0_s, "calibration slower than the boards' start delay"
             assert spin_until(executor, lambda: rig.finished.is_set() and all(
                 len(v) >= 250 for v in out.values()), 20.0), {k: len(v) for k, v in out.items()}
             spin_until(executor, lambda: False, 1.2)   # the bridges' next diagnostics
