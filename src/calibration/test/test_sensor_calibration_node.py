@@ -64,6 +64,9 @@ def _run(ros, tmp_path, accel, gyro, params=(), with_bridge_diagnostics=True):
                                CALIBRATION_QOS)
     pub = tester.create_publisher(Imu, "imu/data_raw", IMU_QOS)
     assert spin_until(ex, lambda: pub.get_subscription_count() > 0, 10.0)
+    # The node's first guidance (latched, depth 1) before any sample: a status subscription
+    # matched only once the routine moved on would see a later status first.
+    assert spin_until(ex, lambda: statuses, 10.0)
     if with_bridge_diagnostics:
         diag = tester.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
         assert spin_until(ex, lambda: diag.get_subscription_count() > 0, 10.0)
