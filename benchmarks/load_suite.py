@@ -19,6 +19,7 @@ import os
 import shutil
 import sys
 import tempfile
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import graph_harness as gh  # noqa: E402
@@ -52,12 +53,14 @@ def main() -> int:
         run = gh.StreamRun(segs, rate, args.walk, args.seed, wd, record=not args.no_record, sample_every_s=2.0,
                            rig_nice=None if args.rig_nice == 0 else args.rig_nice, graph_nice=args.graph_nice)
         err = ""
+        ticks0, t0 = gh.host_cpu_ticks(), time.monotonic()
         try:
             run.run()
         except RuntimeError as exc:
             err = str(exc)
         finally:
             run.close()
+        host = gh.host_load(ticks0, gh.host_cpu_ticks(), time.monotonic() - t0)
         if run.clock.steps or run.clock.stalls:
             err = (err + "; " if err else "") + run.clock.describe(run.t_start).replace("\n", "; ")
         try:
@@ -70,7 +73,7 @@ def main() -> int:
         ok = bool(rows) and r["missing"] + r["nan"] == 0 and (args.no_record or (r["raw_lost"] == 0 and r["ja_lost"] == 0))
         err = err or ("" if rows and rows[0]["instants"] > rows[0]["missing"] else
                       f"calibration_node: {getattr(run, 'calibration_status', '?')}")
-        results.append((rate, r, cpu, ok, err, never))
+        results.append((rate, r, cpu, ok, err, never, host))
         print(f"{rate:g} Hz: {r} cpu {cpu} {'OK' if ok else 'DROPS'} {err}", file=sys.stderr, flush=True)
         fails_in_row = 0 if ok else fails_in_row + 1
         if fails_in_row >= 2 and not args.all:
@@ -85,12 +88,12 @@ def main() -> int:
     if not args.no_record:
         head += " bag raw lost | bag joint_angles lost |"
         sep += "---|---|"
-    head += " CPU rig / fusion / record |"
-    sep += "---|"
+    head += " CPU rig / fusion / record | host: CPU stolen |"
+    sep += "---|---|"
     print(head)
     print(sep)
     best = None
-    for rate, r, cpu, ok, err, never in results:
+    for rate, r, cpu, ok, err, never, host in results:
         if not r or r["missing"] == r["instants"]:
             print(f"| {rate:g} | no joint angles arrived ({err}) |")
             continue
@@ -100,6 +103,7 @@ def main() -> int:
         if not args.no_record:
             line += f" {r['raw_lost']} of {r['raw_delivered']} | {r['ja_lost']} |"
         line += " " + " / ".join(f"{cpu.get(n, math.nan):.2f}" for n in ("rig", "fusion", "record")) + " |"
+        line += f" {100 * host.get('host_steal', math.nan):.1f} % |"
         print(line)
         if ok:
             best = rate
