@@ -191,24 +191,28 @@ def _traced(trace_dir, period, first_valid_s, last_valid_s):
 def _drop_causes(trace_dir, period, dropped_s, n_imus) -> dict:
     """Why each dropped instant (stamps ``dropped_s``, s) was dropped, from the trace points:
     ``not_sent`` (fewer than ``n_imus`` bridges traced a sample of that stamp: the simulated
-    boards or the bus lost it), ``reported_missed`` (a bridge reported that stamp missed or
-    its SYNC overdue: its frames came after the SYNC window), ``late`` (every sample reached
-    a bridge and none was reported: the joint-angle node's deadline passed first)."""
+    boards or the bus lost it), ``reported_missed`` (some bridges, not all, reported that
+    stamp missed: a board's frames came after the SYNC window), ``sync_overdue`` (every
+    bridge reported it: its SYNC came after the SYNC wait), ``late`` (every sample reached a
+    bridge and none was reported: the joint-angle node's deadline passed first)."""
     from imu_driver import latency_trace
-    causes = {"not_sent": 0, "reported_missed": 0, "late": 0}
+    causes = {"not_sent": 0, "reported_missed": 0, "sync_overdue": 0, "late": 0}
     if not len(dropped_s):
         return causes
     tr = latency_trace.load(trace_dir)
     half = 0.5 * period
 
     def near(kind):
-        parts = [s for s, _, _ in tr[kind]]
-        ns = np.sort(np.concatenate(parts)) * 1e-9 if parts else np.zeros(0)
-        return lambda t: int(np.searchsorted(ns, t + half) - np.searchsorted(ns, t - half))
+        """``count(t)``: how many trace files (one per bridge) of ``kind`` hold a stamp within
+        half a period of ``t``."""
+        per_file = [np.sort(s) * 1e-9 for s, _, _ in tr[kind]]
+        return lambda t: sum(int(np.searchsorted(ns, t + half) > np.searchsorted(ns, t - half)) for ns in per_file)
 
     bridged, reported = near("bridge_in"), near("missed_out")
     for t in dropped_s:
-        causes["not_sent" if bridged(t) < n_imus else "reported_missed" if reported(t) else "late"] += 1
+        n_reported = reported(t)
+        causes["not_sent" if bridged(t) < n_imus else "late" if not n_reported else
+               "sync_overdue" if n_reported >= n_imus else "reported_missed"] += 1
     return causes
 
 
@@ -246,10 +250,11 @@ def _table(rows) -> str:
                      f"{r.get('host_busy', math.nan):9.2f} {100 * r.get('host_steal', math.nan):5.1f}% "
                      f"{r.get('load1', math.nan):5.2f}")
         causes = r.get("drop_causes") or {}
-        if causes.get("not_sent", 0) + causes.get("reported_missed", 0) + causes.get("late", 0):
+        if any(v for k, v in causes.items() if k != "after_first_valid_s"):
             lines.append(f"{'':23s}  dropped instants: {causes['not_sent']} not sent by every board, "
-                         f"{causes['reported_missed']} reported missed by a bridge (frames after the SYNC "
-                         f"window), {causes['late']} past the joint-angle node's deadline; "
+                         f"{causes['reported_missed']} reported missed by a bridge (a board's frames after the "
+                         f"SYNC window), {causes['sync_overdue']} with their SYNC reported overdue by every "
+                         f"bridge, {causes['late']} past the joint-angle node's deadline; "
                          f"s after the first valid one: {causes['after_first_valid_s']}")
     return "\n".join(lines)
 

@@ -49,7 +49,7 @@ TOPIC_IMU = "imu/data"
 # joint-angle node stops waiting for it at once instead of at its deadline. Only the first
 # of a run of misses. frame_id MISSED_NO_SYNC: the SYNC of that stamp did not come by its
 # time, so no board sampled; nothing is owed (a late SYNC still brings the samples), but
-# every joint stops until it comes.
+# every joint's status is WARN until it comes.
 TOPIC_IMU_MISSED = "imu/missed"
 MISSED_NO_SYNC = "no_sync"
 TOPIC_CALIBRATION = "calibration"

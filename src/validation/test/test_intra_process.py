@@ -5,6 +5,8 @@ Two joint-angle nodes watch the same two EKF nodes: one wired in-process
 (``EkfNode.add_local_listener`` / ``JointAngleNode.take_local_input``), one subscribed to
 ``imu/data`` over DDS like a node in another process. Every instant both publish must
 carry the same numbers, and the EKFs must keep publishing ``imu/data`` for the DDS one.
+The bridges' hand-over of raw samples to the EKFs (in the bus receive thread) is held to
+the same standard against an EKF fed over DDS.
 """
 import math
 

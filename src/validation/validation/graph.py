@@ -170,7 +170,7 @@ def shutdown_graph(nodes: dict) -> None:
     order = list(reversed(list(nodes.values())))
     inputs = ([nodes["pyboard_sim"]] if "pyboard_sim" in nodes else []) + [
         n for k, n in nodes.items() if k.endswith("/can_bridge")]
-    for node in inputs + [n for n in order if all(n is not m for m in inputs)]:
+    for node in inputs + [n for n in order if n not in inputs]:
         node.destroy_node()
 
 
