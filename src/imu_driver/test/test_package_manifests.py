@@ -39,7 +39,7 @@ IMPORT_KEYS = {
     "websockets": "python3-websockets",
 }
 # Imports with no rosdep key: the apt path installs them from requirements-apt-ros.txt.
-PIP_ONLY = {"c3d", "vqf", "imufusion", "lz4", "zstandard", "foxglove"}
+PIP_ONLY = {"c3d", "ezc3d", "vqf", "imufusion", "lz4", "zstandard", "foxglove"}
 # Pip-only imports whose distribution has another name.
 PIP_DISTRIBUTION = {"foxglove": "foxglove-sdk"}
 # Modules of the firmware (MicroPython on the board) and test-local helpers: not dependencies.

@@ -1,7 +1,8 @@
 """``export``: a simulated session's bag (written by the project's own bag writer and encoders) to
 OpenSim .mot, OpenSense .sto, C3D and CSV, each read back by a reader that is not the exporter's:
-the OpenSim storage format parsed here by its documented rules, C3D with the c3d package's reader
-plus a raw check of the C3D header words, CSV with the csv module."""
+the OpenSim storage format parsed here by its documented rules, C3D with the c3d package's reader,
+with ezc3d (a separate C++ implementation) and by a raw check of the C3D header words, CSV with
+the csv module."""
 import csv
 import math
 import struct
@@ -178,6 +179,39 @@ def test_c3d_angles_and_gait_events_read_back(session_bag, tmp_path, capsys):
     err_s = [np.min(np.abs(truth - x)) for x in ev_t]
     assert max(err_s) < 0.03, err_s
     assert "gait events" in stdout
+
+
+def test_c3d_read_back_by_ezc3d(session_bag, tmp_path, capsys):
+    """ezc3d, an implementation independent of the c3d package that wrote the file, reads the same
+    points, residuals, units and gait events."""
+    import ezc3d
+    bag, session, names, pos, keep = session_bag
+    out = tmp_path / "trial.c3d"
+    code, _, err = _run([bag, out, "--format", "c3d"], capsys)
+    assert code == 0, err
+    n = session.t.size
+    c = ezc3d.c3d(str(out))
+    point = c["parameters"]["POINT"]
+    assert [lb.strip() for lb in point["LABELS"]["value"]] == ["RHipAngles", "RKneeAngles", "RAnkleAngles"]
+    assert float(point["RATE"]["value"][0]) == pytest.approx(100.0)
+    assert point["ANGLE_UNITS"]["value"][0].strip() == "deg"
+    xyz = c["data"]["points"]                       # (4, points, frames), homogeneous
+    residual = c["data"]["meta_points"]["residuals"][0]   # (points, frames); < 0 marks invalid
+    assert xyz.shape == (4, 3, n)
+    valid = residual[1] >= 0
+    assert valid.sum() == n - (GAP[1] - GAP[0]) - len(NAN_AT)
+    assert not valid[GAP[0]:GAP[1]].any() and not valid[list(NAN_AT)].any()
+    assert np.all(np.isnan(xyz[:3, 1, ~valid]))     # ezc3d gives invalid points as NaN
+    assert np.allclose(xyz[0, 1, valid], np.degrees(session.joint_angles["knee_flexion_r"])[valid], atol=1e-3)
+    for axis, j in enumerate(("hip_flexion_r", "hip_adduction_r", "hip_rotation_r")):
+        assert np.allclose(xyz[axis, 0, valid], np.degrees(session.joint_angles[j])[valid], atol=1e-3)
+    event = c["parameters"]["EVENT"]
+    times = np.asarray(event["TIMES"]["value"]).reshape(2, -1)   # row 0 minutes, row 1 seconds
+    ev_t = times[0] * 60.0 + times[1]
+    assert int(event["USED"]["value"][0]) == ev_t.size >= 5
+    assert {lb.strip() for lb in event["LABELS"]["value"]} == {"Foot Strike"}
+    truth = session.events["initial_contact_r"] - session.t[0]
+    assert max(np.min(np.abs(truth - x)) for x in ev_t) < 0.03
 
 
 def test_c3d_read_by_the_projects_reference_reader(session_bag, tmp_path, capsys):
