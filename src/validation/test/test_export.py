@@ -17,6 +17,10 @@ from validation.export import main
 from validation.export_formats import OPENSENSE_BODIES
 from validation.simbag import BASE_STAMP_NS
 
+# The <range> of the knee_angle_r coordinate in the models' own files: gait2392_simbody.osim
+# "-2.0944 0.17453" rad (flexion negative), Rajagopal2015.osim "0 2.0944" rad (flexion positive),
+# widened by 5° for the small hyperextension a walking knee shows.
+KNEE_ANGLE_RANGE_DEG = {"gait2392": (-125.0, 15.0), "rajagopal": (-5.0, 125.0)}
 GAP = (700, 720)            # joint_angles messages not written (a dropped stretch)
 NAN_AT = range(900, 905)    # written with NaN positions (invalid)
 
@@ -100,6 +104,8 @@ def test_mot_in_degrees_with_opensim_names_and_signs(session_bag, tmp_path, caps
     # knee flexion in walking peaks near 60°: positive for Rajagopal, negative for gait2392
     knee = data[:, labels.index("knee_angle_r")]
     assert (np.nanmax(knee) > 40 and np.nanmin(knee) > -15) if knee_sign > 0 else (np.nanmin(knee) < -40)
+    lo, hi = KNEE_ANGLE_RANGE_DEG[model]
+    assert lo <= np.nanmin(knee) and np.nanmax(knee) <= hi, (np.nanmin(knee), np.nanmax(knee))
 
 
 def test_sto_opensense_orientations(session_bag, tmp_path, capsys):

@@ -23,8 +23,8 @@ ankle_dorsiflexion_<s>  ankle_angle_<s>      +1         +1
 
 Both models mirror the left hip's axes, so flexion, adduction and internal rotation are
 positive on both sides, like the contract; ankle_angle is dorsiflexion positive. The
-knee differs: gait2392's ``knee_angle_r`` ranges over −120°…10° (flexion negative),
-Rajagopal's over 0°…120° (flexion positive). The hip is a three-axis joint flexion →
+knee differs: in ``gait2392_simbody.osim`` the ``knee_angle_r`` coordinate's range is
+−120°…10° (flexion negative), in ``Rajagopal2015.osim`` 0°…120° (flexion positive). The hip is a three-axis joint flexion →
 adduction → rotation about the pelvis' medio-lateral, then floating, then femoral axes,
 the contract's own Cardan sequence; the models' knees and ankles are one-degree-of-freedom
 joints (the knee with coupled translations, the ankle about an oblique talocrural axis),
