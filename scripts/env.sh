@@ -14,7 +14,8 @@ if [ -z "${ROS_DISTRO:-}" ] || [ -n "${MARCHA_USE_WHEELS:-}" ]; then
   fi
 fi
 if [ -f "$_marcha_root/install/vendor/local_setup.bash" ] && { [ -z "${ROS_DISTRO:-}" ] || [ -n "${MARCHA_USE_WHEELS:-}" ]; }; then
-  # tf2_msgs generated for the wheel environment (scripts/build_tf2_msgs), if it was.
+  # tf2_msgs and rosbag2_interfaces generated for the wheel environment (scripts/build_vendor_msgs),
+  # if they were: before the workspace, whose packages use them.
   # shellcheck disable=SC1091
   . "$_marcha_root/install/vendor/local_setup.bash"
 fi

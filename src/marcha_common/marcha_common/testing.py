@@ -13,8 +13,10 @@ and destroy it at the end::
 """
 from __future__ import annotations
 
+import importlib.util
 import os
 import time
+from pathlib import Path
 
 # colcon test runs the packages' suites in parallel: each needs a DDS domain of its own,
 # or one package's latched topics reach another's tests.
@@ -98,3 +100,46 @@ def latest_status(diagnostic_arrays, name: str):
             if st.name == name:
                 return st, {kv.key: kv.value for kv in st.values}
     return None, {}
+
+
+# Search paths a sourced colcon prefix adds to (local_setup.bash).
+_SEARCH_PATHS = ("PYTHONPATH", "AMENT_PREFIX_PATH", "CMAKE_PREFIX_PATH", "COLCON_PREFIX_PATH", "LD_LIBRARY_PATH",
+                 "PATH")
+
+
+def vendor_prefix(module: str) -> str | None:
+    """The ``install/vendor`` prefix ``module`` is imported from, or None.
+
+    ``scripts/build_vendor_msgs`` builds the message packages the wheels lack there. None where
+    ``module`` is not installed, or comes from elsewhere (an apt ROS).
+    """
+    spec = importlib.util.find_spec(module)
+    if spec is None or not spec.origin:
+        return None
+    parts = Path(spec.origin).resolve().parts
+    for k in range(len(parts) - 1):
+        if parts[k:k + 2] == ("install", "vendor"):
+            return str(Path(*parts[:k + 2]))
+    return None
+
+
+def environment_without(prefix: str) -> dict:
+    """A copy of ``os.environ`` whose search paths leave out everything under ``prefix``.
+
+    For a subprocess that must not find the packages installed there (a node's behaviour where
+    they are missing).
+    """
+    root = Path(prefix).resolve()
+    env = dict(os.environ)
+    for name in _SEARCH_PATHS:
+        if name in env:
+            kept = [p for p in env[name].split(os.pathsep) if p and not _under(Path(p), root)]
+            env[name] = os.pathsep.join(kept)
+    return env
+
+
+def _under(path: Path, root: Path) -> bool:
+    try:
+        return path.resolve().is_relative_to(root)
+    except OSError:
+        return False

@@ -10,7 +10,7 @@ and the URDF on ``robot_description`` (``std_msgs/String``, transient local) for
 and Foxglove. With it, RViz's RobotModel and TF displays show the skeleton.
 
 Needs ``tf2_msgs`` (apt ``ros-jazzy-tf2-msgs``; in the wheel environment
-``scripts/build_tf2_msgs`` generates it); without it the node refuses to start with one
+``scripts/build_vendor_msgs`` generates it); without it the node refuses to start with one
 line (``live_view`` shows the skeleton without it). Parameters: ``height`` (body
 height for the segment lengths, m; 0: the model's defaults).
 """
@@ -41,7 +41,7 @@ def tf_message_class():
         from tf2_msgs.msg import TFMessage
     except ImportError:
         raise CliError("skeleton_tf: tf2_msgs is not installed (apt: ros-jazzy-tf2-msgs; without an apt ROS: "
-                       "scripts/build_tf2_msgs); ros2 run marcha_description live_view shows the skeleton "
+                       "scripts/build_vendor_msgs); ros2 run marcha_description live_view shows the skeleton "
                        "without it") from None
     return TFMessage
 

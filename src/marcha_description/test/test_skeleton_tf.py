@@ -1,9 +1,10 @@
 """skeleton_tf over real DDS: the graph's topics in (pelvis imu/data, joint_angles,
 calibrations), /tf, /tf_static and robot_description out.
 
-The publishing half needs tf2_msgs (an apt ROS, or scripts/build_tf2_msgs in the wheel
-environment); where it is missing the node's one-line refusal is tested instead, and the input
-half (the transforms it would send) is tested over DDS either way."""
+The publishing half needs tf2_msgs (an apt ROS, or scripts/build_vendor_msgs in the wheel
+environment). The node's one-line refusal where tf2_msgs is missing is tested where it is missing,
+or built into install/vendor (hidden from the node's process); the input half (the transforms it
+would send) is tested over DDS either way."""
 import math
 import os
 import subprocess
@@ -20,7 +21,7 @@ from std_msgs.msg import String
 
 from marcha_common import contract
 from marcha_common.qos import CALIBRATION_QOS, IMU_QOS, JOINT_ANGLES_QOS
-from marcha_common.testing import ros_graph, spin_until
+from marcha_common.testing import environment_without, ros_graph, spin_until, vendor_prefix
 from marcha_description.inputs import SkeletonInputs
 from marcha_description.model import kinematic_chain, segment_orientations
 from marcha_description.skeleton import Skeleton
@@ -121,17 +122,20 @@ def _has_tf2_msgs():
         return False
 
 
-@pytest.mark.skipif(_has_tf2_msgs(), reason="tf2_msgs is installed: the node starts (next test)")
+@pytest.mark.skipif(_has_tf2_msgs() and vendor_prefix("tf2_msgs") is None,
+                    reason="tf2_msgs comes with the ROS installation: the node starts (next test)")
 def test_without_tf2_msgs_the_node_refuses_in_one_line():
+    prefix = vendor_prefix("tf2_msgs")   # built by scripts/build_vendor_msgs: hide it from the node
+    env = environment_without(prefix) if prefix else dict(os.environ)
     proc = subprocess.run([sys.executable, "-m", "marcha_description.skeleton_tf_node"], capture_output=True,
-                          text=True, timeout=60, env=dict(os.environ))
+                          text=True, timeout=60, env=env)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         "error: skeleton_tf: tf2_msgs is not installed (apt: ros-jazzy-tf2-msgs; without an apt ROS: "
-        "scripts/build_tf2_msgs); ros2 run marcha_description live_view shows the skeleton without it"]
+        "scripts/build_vendor_msgs); ros2 run marcha_description live_view shows the skeleton without it"]
 
 
-@pytest.mark.skipif(not _has_tf2_msgs(), reason="tf2_msgs is not installed (an apt ROS, or scripts/build_tf2_msgs)")
+@pytest.mark.skipif(not _has_tf2_msgs(), reason="tf2_msgs is not installed (an apt ROS, or scripts/build_vendor_msgs)")
 def test_skeleton_tf_publishes_tf_tf_static_and_robot_description(ros):
     from tf2_msgs.msg import TFMessage
     from marcha_description.skeleton_tf_node import LATCHED_QOS, TF_QOS, SkeletonTf

@@ -1,9 +1,15 @@
 """The recorder's services over real DDS (pause, resume, split_bagfile, called by a service
-client) and its trial name; the bag read back by the mcap library."""
+client) and its trial name; the bag read back by the mcap library.
+
+The services have rosbag2's own types (rosbag2_interfaces/srv/Pause, Resume, SplitBagfile) where
+rosbag2_interfaces is installed (an apt ROS, or scripts/build_vendor_msgs), else std_srvs/Trigger:
+both are tested where rosbag2_interfaces is installed (the Trigger path with it hidden from the
+import system), the Trigger path alone where it is not."""
 import subprocess
 import sys
 import time
 
+import pytest
 import rclpy
 import yaml
 from rclpy.executors import SingleThreadedExecutor
@@ -32,7 +38,37 @@ def call(executor, client, timeout_s=20.0):
     return fut.result()
 
 
-def test_pause_resume_split_over_dds_and_trial_in_metadata(ctx, tmp_path):
+def _hide_rosbag2_interfaces(monkeypatch):
+    """``import rosbag2_interfaces`` fails in this test, as where it is not installed."""
+    monkeypatch.setitem(sys.modules, "rosbag2_interfaces", None)
+    monkeypatch.setitem(sys.modules, "rosbag2_interfaces.srv", None)
+
+
+def test_pause_resume_split_over_dds_and_trial_in_metadata(ctx, tmp_path, monkeypatch):
+    from std_srvs.srv import Trigger
+    _hide_rosbag2_interfaces(monkeypatch)
+    assert set(_service_types().values()) == {Trigger}
+    responses = _pause_resume_split(ctx, tmp_path)
+    assert [(r.success, r.message) for r in responses] == [
+        (True, "paused"), (True, "resumed"), (True, "now writing trial_bag_1.mcap")]
+
+
+def test_rosbag2_service_types_over_dds(ctx, tmp_path):
+    srv = pytest.importorskip("rosbag2_interfaces.srv", reason="rosbag2_interfaces is not installed "
+                              "(an apt ROS, or scripts/build_vendor_msgs): the Trigger path is tested above")
+    assert _service_types() == {"pause": srv.Pause, "resume": srv.Resume, "split_bagfile": srv.SplitBagfile}
+    responses = _pause_resume_split(ctx, tmp_path, advertised={
+        "/recorder/pause": "rosbag2_interfaces/srv/Pause", "/recorder/resume": "rosbag2_interfaces/srv/Resume",
+        "/recorder/split_bagfile": "rosbag2_interfaces/srv/SplitBagfile"})
+    assert [type(r) for r in responses] == [srv.Pause.Response, srv.Resume.Response, srv.SplitBagfile.Response]
+
+
+def _pause_resume_split(ctx, tmp_path, advertised=None):
+    """Record, pause, resume, split over DDS with the recorder's service types; check the bag.
+
+    ``advertised``: service name -> type name the graph must show (as ``ros2 service type``).
+    Returns the three responses.
+    """
     from mcap.reader import make_reader
     src = rclpy.create_node("services_rig", context=ctx)
     pub = src.create_publisher(Imu, TOPIC, IMU_QOS)
@@ -46,9 +82,15 @@ def test_pause_resume_split_over_dds_and_trial_in_metadata(ctx, tmp_path):
     types = _service_types()
     clients = {name: src.create_client(types[name], f"/recorder/{name}") for name in types}
     sent = {"before": [], "paused": [], "after": [], "split": []}
+    responses = []
     i = 0
     try:
         assert spin_until(ex, lambda: pub.get_subscription_count() > 0, 30), "the recorder never subscribed"
+        if advertised:
+            def shown():
+                graph = dict(src.get_service_names_and_types())
+                return {name: graph.get(name) for name in advertised}
+            assert spin_until(ex, lambda: shown() == {n: [t] for n, t in advertised.items()}, 20), shown()
 
         def publish(phase, n):
             nonlocal i
@@ -61,15 +103,15 @@ def test_pause_resume_split_over_dds_and_trial_in_metadata(ctx, tmp_path):
             assert spin_until(ex, lambda: rec.counts.get(TOPIC, 0) + rec.paused_dropped >= i, 20)
 
         publish("before", 30)
-        r = call(ex, clients["pause"])
-        assert getattr(r, "success", True) and rec.paused
+        responses.append(call(ex, clients["pause"]))
+        assert getattr(responses[-1], "success", True) and rec.paused
         publish("paused", 20)
         assert rec.paused_dropped == 20
-        r = call(ex, clients["resume"])
-        assert getattr(r, "success", True) and not rec.paused
+        responses.append(call(ex, clients["resume"]))
+        assert getattr(responses[-1], "success", True) and not rec.paused
         publish("after", 25)
-        r = call(ex, clients["split_bagfile"])
-        assert getattr(r, "success", True) and rec.writer.current_file == "trial_bag_1.mcap"
+        responses.append(call(ex, clients["split_bagfile"]))
+        assert getattr(responses[-1], "success", True) and rec.writer.current_file == "trial_bag_1.mcap"
         publish("split", 15)
     finally:
         rec.destroy_node()
@@ -89,6 +131,7 @@ def test_pause_resume_split_over_dds_and_trial_in_metadata(ctx, tmp_path):
     assert info["custom_data"]["trial"] == "walk 3 (fast)"
     assert info["relative_file_paths"] == ["trial_bag_0.mcap", "trial_bag_1.mcap"]
     assert info["message_count"] == 30 + 25 + 15 + 1   # and the latched /session_info
+    return responses
 
 
 def _stamp(data: bytes) -> int:

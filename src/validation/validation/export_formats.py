@@ -24,8 +24,9 @@ ankle_dorsiflexion_<s>  ankle_angle_<s>      +1         +1
 Both models mirror the left hip's axes, so flexion, adduction and internal rotation are
 positive on both sides, like the contract; ankle_angle is dorsiflexion positive. The
 knee differs: in ``gait2392_simbody.osim`` the ``knee_angle_r`` coordinate's range is
-−120°…10° (flexion negative), in ``Rajagopal2015.osim`` 0°…120° (flexion positive). The hip is a three-axis joint flexion →
-adduction → rotation about the pelvis' medio-lateral, then floating, then femoral axes,
+−120°…10° (flexion negative), in ``Rajagopal2015.osim`` 0°…120° (flexion positive). The
+hip is a three-axis joint flexion → adduction → rotation about the pelvis' medio-lateral,
+then floating, then femoral axes,
 the contract's own Cardan sequence; the models' knees and ankles are one-degree-of-freedom
 joints (the knee with coupled translations, the ankle about an oblique talocrural axis),
 so exported knee and ankle angles are what a clinician reads, a starting value for
