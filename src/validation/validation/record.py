@@ -19,7 +19,8 @@ Services, with rosbag2's recorder names: ``~/pause`` (messages that arrive are n
 written, and counted, until ``~/resume``), ``~/resume`` and ``~/split_bagfile`` (finish the
 current MCAP file and go on in the next).  rosbag2's own types
 (``rosbag2_interfaces/srv/Pause``, ``Resume``, ``SplitBagfile``) are used where that package
-is installed, else ``std_srvs/srv/Trigger`` (which also says what happened).  A trial
+is installed (an apt ROS; ``scripts/build_vendor_msgs`` in the wheel environment), else
+``std_srvs/srv/Trigger`` (which also says what happened).  A trial
 name (``trial`` parameter, or ``--trial NAME`` on the command line) goes into the bag's
 ``metadata.yaml`` ``custom_data`` and the session context.
 """
