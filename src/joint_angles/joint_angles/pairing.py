@@ -15,6 +15,15 @@ from collections import deque
 
 import numpy as np
 
+from joint_angles.deadline import (AUTO_DEADLINE_INITIAL_S, AUTO_DEADLINE_MAX_S, AUTO_DEADLINE_MIN_S,
+                                   AUTO_DEADLINE_PERIODS, AUTO_DEADLINE_SPREADS, DEADLINE_GRACE_S, SPREAD_MEMORY_S,
+                                   TIMING_UPDATE_S, DeadlineTiming)
+
+__all__ = ["PendingInstant", "instant_for", "cluster_instants", "suppress_uncertain", "Instant", "SegmentState",
+           "InstantPairing", "STAMP_JUMP_NS", "AUTO_DEADLINE_PERIODS", "AUTO_DEADLINE_SPREADS", "AUTO_DEADLINE_MIN_S",
+           "AUTO_DEADLINE_MAX_S", "AUTO_DEADLINE_INITIAL_S", "SPREAD_MEMORY_S", "TIMING_UPDATE_S", "DEADLINE_GRACE_S",
+           "DeadlineTiming"]
+
 
 class PendingInstant:
     """Hold an instant being filled.
@@ -158,24 +167,8 @@ def suppress_uncertain(angles: np.ndarray, sigma: np.ndarray, valid: np.ndarray,
     return a, e, over
 
 
-# --- the live pairing: instants, deadlines, absent segments ---------------------------------
+# --- the live pairing: instants, late and absent segments (the deadlines: joint_angles.deadline)
 
-# deadline_s 0 (automatic, the default): this many sample periods of the fastest segment
-# (from the stamps), or this many times the largest arrival spread of the last
-# SPREAD_MEMORY_S if that is longer, within the floor (below it the executor's own
-# jitter makes NaN instants) and the ceiling (a host that delivers an instant's samples
-# further apart than that is overloaded: its instants go NaN, and diagnostics say why);
-# the initial value until a period is measured.
-AUTO_DEADLINE_PERIODS = 1.2
-AUTO_DEADLINE_SPREADS = 1.5
-AUTO_DEADLINE_MIN_S = 0.003
-AUTO_DEADLINE_MAX_S = 0.020
-AUTO_DEADLINE_INITIAL_S = 0.012
-SPREAD_MEMORY_S = 5.0
-TIMING_UPDATE_S = 0.5   # how often the deadline and the all-silent watch follow the measured period
-# An instant found past its deadline times out this much later, after the caller has
-# taken whatever samples were already queued (see InstantPairing.on_deadline).
-DEADLINE_GRACE_S = 0.0003
 _RECENT_INSTANTS = 16   # published instants remembered, to tell how late a late sample was
 # A stamp this far from the segments streaming right now is a clock fault, not a sample
 # time: accepting it would make every later sample of the others look late (or stale).
@@ -243,7 +236,7 @@ def _ignore(*_args):
     return None
 
 
-class InstantPairing:
+class InstantPairing(DeadlineTiming):
     """Which samples of which segments form one instant, and when an instant goes out.
 
     No ROS: stamps in ns, arrival times from ``clock()`` (monotonic s, injected). Instants
@@ -270,18 +263,13 @@ class InstantPairing:
     def __init__(self, segments, tol_ns: int, deadline_param: float, clock, publish, report=_ignore):
         self.segments = tuple(segments)
         self.tol_ns = int(tol_ns)
-        self.deadline_param = float(deadline_param)
-        self.deadline_s = self.deadline_param or AUTO_DEADLINE_INITIAL_S
+        super().__init__(deadline_param)
         self._clock, self._publish, self._report = clock, publish, report
         self.state = {s: SegmentState() for s in self.segments}
         self.pending = []                 # Instant, sorted by key_ns
         self.last_published_ns = None
         self.published = 0
         self.incomplete = 0
-        # Arrival spread (s) of the instants: the largest per TIMING_UPDATE_S, the last
-        # SPREAD_MEMORY_S of them; late samples count with how late they came.
-        self._spread_now = 0.0
-        self._spreads = deque(maxlen=int(round(SPREAD_MEMORY_S / TIMING_UPDATE_S)))
         self._recent = deque(maxlen=_RECENT_INSTANTS)
         # A bridge reported the SYNC of this stamp overdue (no board sampled), and how often.
         self.no_sync_from_ns = None
@@ -290,110 +278,6 @@ class InstantPairing:
         self._absent_by_silence = False
         self.all_silent = False
         self.silence_s = self.silence_after_s()
-
-    # --- timing ----------------------------------------------------------------------------
-    def stream_period_s(self):
-        """Return the fastest segment's sample period from its stamps.
-
-        The minimum over segments: one segment's gap does not stretch it.
-
-        Returns
-        -------
-        float or None
-            Period, s; None while none is measured.
-        """
-        periods = [st.period_ns for st in self.state.values() if st.period_ns > 0]
-        return min(periods) * 1e-9 if periods else None
-
-    def recent_spread_s(self) -> float:
-        """Return the largest arrival spread of the last ``SPREAD_MEMORY_S``, s."""
-        return max(self._spread_now, max(self._spreads, default=0.0))
-
-    def auto_deadline_s(self) -> float:
-        """Return the automatic deadline, s (see ``AUTO_DEADLINE_*``)."""
-        period_s = self.stream_period_s()
-        if period_s is None:
-            return AUTO_DEADLINE_INITIAL_S
-        wanted = max(AUTO_DEADLINE_PERIODS * period_s, AUTO_DEADLINE_SPREADS * self.recent_spread_s())
-        return min(AUTO_DEADLINE_MAX_S, max(AUTO_DEADLINE_MIN_S, wanted))
-
-    def silence_after_s(self) -> float:
-        """Return the time after the last published instant at which every segment counts as silent, s.
-
-        One sample period (or the deadline while none is measured) plus the deadline.
-        """
-        period_s = self.stream_period_s()
-        return (self.deadline_s if period_s is None else period_s) + self.deadline_s
-
-    def set_deadline_param(self, deadline_s: float) -> bool:
-        """Set a new deadline parameter.
-
-        Parameters
-        ----------
-        deadline_s : float
-            Deadline, s; 0: automatic.
-
-        Returns
-        -------
-        bool
-            :meth:`update_timing`'s answer.
-        """
-        self.deadline_param = float(deadline_s)
-        return self.update_timing()
-
-    def _note_spread(self, spread_s: float) -> None:
-        """An instant's samples arrived ``spread_s`` apart (or a late one that much after the
-        instant's first): an automatic deadline rises at once to cover it, and falls back
-        only once it is ``SPREAD_MEMORY_S`` old."""
-        if spread_s > self._spread_now:
-            self._spread_now = spread_s
-            if not self.deadline_param and AUTO_DEADLINE_SPREADS * spread_s > self.deadline_s:
-                self.deadline_s = self.auto_deadline_s()
-
-    def timing_tick(self) -> bool:
-        """Move the spreads on one slot and update the timing; call every ``TIMING_UPDATE_S``.
-
-        Returns
-        -------
-        bool
-            :meth:`update_timing`'s answer.
-        """
-        self._spreads.append(self._spread_now)
-        self._spread_now = 0.0
-        return self.update_timing()
-
-    def update_timing(self) -> bool:
-        """Update the deadline and the all-silent time from what was measured.
-
-        Returns
-        -------
-        bool
-            True when the silence time changed (by over 1 %).
-        """
-        self.deadline_s = self.deadline_param or self.auto_deadline_s()
-        silence_s = self.silence_after_s()
-        if abs(silence_s - self.silence_s) > 0.01 * self.silence_s:
-            self.silence_s = silence_s
-            return True
-        return False
-
-    def next_due(self, now: float):
-        """Return when the oldest pending instant needs :meth:`on_deadline`.
-
-        Parameters
-        ----------
-        now : float
-            Clock time, s.
-
-        Returns
-        -------
-        float or None
-            Clock time, s; None when nothing is pending.
-        """
-        if not self.pending:
-            return None
-        inst = self.pending[0]
-        return now + DEADLINE_GRACE_S if inst.overdue else inst.first_wall + self.deadline_s
 
     # --- input -----------------------------------------------------------------------------
     def streaming(self, now: float) -> bool:
