@@ -174,14 +174,8 @@ def foot_stances(t, gyro, accel, bias, usable, th: GaitThresholds = GaitThreshol
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro : ndarray, shape (N, 3)
-        Angular velocity in the sensor frame, rad/s.
-    accel : ndarray, shape (N, 3)
-        Specific force in the sensor frame, m/s².
-    bias : ndarray, shape (3,)
-        Gyro bias in the sensor frame, rad/s.
+    t, gyro, accel, bias
+        See :func:`progression_heading`.
     usable : ndarray of bool, shape (N,)
         Walking and not turning.
     th : GaitThresholds, optional
@@ -225,21 +219,10 @@ def foot_progression_heading(t, gyro, accel, bias, q_g_sensor, usable, th: GaitT
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro : ndarray, shape (N, 3)
-        Angular velocity in the sensor frame, rad/s.
-    accel : ndarray, shape (N, 3)
-        Specific force in the sensor frame, m/s².
-    bias : ndarray, shape (3,)
-        Gyro bias in the sensor frame, rad/s.
-    q_g_sensor : Rotation
-        Orientation of the sensor in its gravity-aligned frame ``G``.
-    usable : ndarray of bool, shape (N,)
-        Walking and not turning.
-    th : GaitThresholds, optional
-    seg : str, optional
-        Segment name, for messages.
+    t, gyro, accel, bias, q_g_sensor, seg
+        See :func:`progression_heading`.
+    usable, th
+        See :func:`foot_stances`.
 
     Returns
     -------

@@ -149,13 +149,8 @@ def scan_protocol(t, gyro, accel, segments, thresholds: CalibrationThresholds = 
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro : dict of str to ndarray, shape (N, 3)
-        Segment → angular velocity in the sensor frame, rad/s.
-    accel : dict of str to ndarray, shape (N, 3)
-        Segment → specific force in the sensor frame, m/s².
-    segments : sequence of str
+    t, gyro, accel, segments
+        The recording, as in :func:`calibration.anatomical.calibrate`.
     thresholds : CalibrationThresholds, optional
 
     Returns
@@ -220,11 +215,8 @@ def detect_phases(t, gyro, accel, segments, thresholds: CalibrationThresholds = 
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro, accel : dict of str to ndarray, shape (N, 3)
-        Segment → angular velocity (rad/s) and specific force (m/s²) in the sensor frame.
-    segments : sequence of str
+    t, gyro, accel, segments
+        The recording, as in :func:`calibration.anatomical.calibrate`.
     thresholds : CalibrationThresholds, optional
 
     Returns

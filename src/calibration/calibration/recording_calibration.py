@@ -98,14 +98,8 @@ def calibrate_recording(t, gyro, accel, segments, thresholds: CalibrationThresho
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro : dict of str to ndarray, shape (N, 3)
-        Segment → angular velocity in the sensor frame, rad/s.
-    accel : dict of str to ndarray, shape (N, 3)
-        Segment → specific force in the sensor frame, m/s².
-    segments : sequence of str
-        Segments to calibrate.
+    t, gyro, accel, segments
+        The recording, as in :func:`calibration.anatomical.calibrate`.
     thresholds : CalibrationThresholds, optional
     gait : GaitThresholds, optional
     methods : sequence of str, optional
@@ -165,11 +159,8 @@ def standing_start(t, gyro, accel, segments, th: CalibrationThresholds = Calibra
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro, accel : dict of str to ndarray, shape (N, 3)
-        Segment → angular velocity (rad/s) and specific force (m/s²) in the sensor frame.
-    segments : sequence of str
+    t, gyro, accel, segments
+        The recording, as in :func:`calibration.anatomical.calibrate`.
     th : CalibrationThresholds, optional
 
     Returns
@@ -224,11 +215,8 @@ def calibrate_without_protocol(t, gyro, accel, segments, th: CalibrationThreshol
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro, accel : dict of str to ndarray, shape (N, 3)
-        Segment → angular velocity (rad/s) and specific force (m/s²) in the sensor frame.
-    segments : sequence of str
+    t, gyro, accel, segments
+        The recording, as in :func:`calibration.anatomical.calibrate`.
     th : CalibrationThresholds
     gait : GaitThresholds
     methods : sequence of str, optional

@@ -437,15 +437,10 @@ def run_filter_batch(t, gyro, accel, params: EkfParameters | None = None, *,
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s (pass ``stamp_ns * 1e-9`` as the node computes it).
-    gyro : ndarray, shape (N, 3)
-        Angular velocity, sensor frame, rad/s.
-    accel : ndarray, shape (N, 3)
-        Specific force, sensor frame, m/s².
+    t, gyro, accel, covariance
+        See :meth:`OrientationEkf.update_batch` (pass ``t`` as ``stamp_ns * 1e-9``, as the node
+        computes it).
     params : EkfParameters, optional
-    covariance : bool, optional
-        Whether to return the attitude covariance per sample.
 
     Returns
     -------
@@ -459,13 +454,8 @@ def run_filter(t, gyro, accel, params: EkfParameters | None = None, *, return_fi
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro : ndarray, shape (N, 3)
-        Angular velocity, sensor frame, rad/s.
-    accel : ndarray, shape (N, 3)
-        Specific force, sensor frame, m/s².
-    params : EkfParameters, optional
+    t, gyro, accel, params
+        See :func:`run_filter_batch`.
     return_filter : bool, optional
         Also return the filter.
 

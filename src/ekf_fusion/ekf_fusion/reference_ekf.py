@@ -383,12 +383,8 @@ class ReferenceEkf:
 
         Parameters
         ----------
-        t : float
-            Sample time, s.
-        gyro : ndarray, shape (3,)
-            Angular velocity, sensor frame, rad/s.
-        accel : ndarray, shape (3,)
-            Specific force, sensor frame, m/s².
+        t, gyro, accel
+            See :meth:`ekf_fusion.filter.OrientationEkf.update` (``t`` is its ``t_s``).
 
         Returns
         -------
@@ -487,13 +483,8 @@ def run_reference(t, gyro, accel, params: EkfParameters | None = None):
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro : ndarray, shape (N, 3)
-        Angular velocity, sensor frame, rad/s.
-    accel : ndarray, shape (N, 3)
-        Specific force, sensor frame, m/s².
-    params : EkfParameters, optional
+    t, gyro, accel, params
+        See :func:`ekf_fusion.filter.run_filter_batch`.
 
     Returns
     -------

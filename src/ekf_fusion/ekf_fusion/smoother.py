@@ -90,12 +90,8 @@ def smooth_filter_batch(t, gyro, accel, params: EkfParameters | None = None) -> 
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro : ndarray, shape (N, 3)
-        Angular velocity, sensor frame, rad/s.
-    accel : ndarray, shape (N, 3)
-        Specific force, sensor frame, m/s².
+    t, gyro, accel
+        See :meth:`~ekf_fusion.filter.OrientationEkf.update_batch`.
     params : EkfParameters, optional
         The causal filter's (its gap length, ranges and rest settings decide what is accepted).
 
