@@ -215,9 +215,8 @@ def detect_phases(t, gyro, accel, segments, thresholds: CalibrationThresholds = 
 
     Parameters
     ----------
-    t, gyro, accel, segments
-        The recording, as in :func:`calibration.anatomical.calibrate`.
-    thresholds : CalibrationThresholds, optional
+    t, gyro, accel, segments, thresholds
+        See :func:`scan_protocol`.
 
     Returns
     -------

@@ -95,7 +95,7 @@ def rmse(estimate, reference) -> float:
     Parameters
     ----------
     estimate, reference : array_like, shape (N,)
-        Signals in any one unit.
+        Signals in any one unit; pairs with a NaN are left out (:func:`paired_finite`).
 
     Returns
     -------
@@ -111,8 +111,8 @@ def mae(estimate, reference) -> float:
 
     Parameters
     ----------
-    estimate, reference : array_like, shape (N,)
-        Signals in any one unit.
+    estimate, reference
+        See :func:`rmse`.
 
     Returns
     -------
@@ -128,8 +128,8 @@ def bland_altman(estimate, reference) -> dict:
 
     Parameters
     ----------
-    estimate, reference : array_like, shape (N,)
-        Signals in any one unit.
+    estimate, reference
+        See :func:`rmse`.
 
     Returns
     -------
@@ -207,8 +207,8 @@ def rom_errors(estimate_rad, reference_rad, cycles) -> dict:
     ----------
     estimate_rad, reference_rad : array_like, shape (N,)
         Joint angle, rad.
-    cycles : sequence of (int, int)
-        ``(start_idx, end_idx)``, end exclusive.
+    cycles
+        See :func:`range_of_motion`.
 
     Returns
     -------
