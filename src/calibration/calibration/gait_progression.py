@@ -93,8 +93,21 @@ def progression_heading(t, gyro, accel, bias, q_g_sensor, walking: WalkingData, 
     if mean_speed < th.min_progression_speed_m_s:
         raise CalibrationError(f"segment {seg}: too slow to tell the walking direction ({mean_speed:.2f} m/s): "
                                f"walk straight at a normal pace after standing", redo=["walking"])
-    # Jackknife over strides (or seconds): the fit again without each in turn.
-    lo = k1 - 1
+    sd, used = _jackknife_sd_deg(t, strides, k1 - 1, stop, fit, v_g, to_g, tau, heading)
+    unc = float(np.hypot(sd, th.heading_floor_deg))
+    metrics = {"progression_s": float(t[stop - 1] - t[start]), "progression_straight_s": straight_s,
+               "progression_speed_m_s": mean_speed, "progression_drift_m_s2": float(np.linalg.norm(drift)),
+               "jackknife_sd_deg": sd, "strides_used": used}
+    return float(np.angle(np.exp(1j * heading))), unc, metrics
+
+
+def _jackknife_sd_deg(t, strides, lo, stop, fit, v_g, to_g, tau, heading) -> tuple:
+    """Jackknife SD (deg) of :func:`progression_heading`'s fit over strides (or seconds), and how many fits.
+
+    The fit is done again without each stride in turn (strides within ``[lo, stop)``; with
+    fewer than 3 there, one-second chunks); ``fit``, ``v_g``, ``to_g``, ``tau`` are the
+    integration's arrays from index ``lo`` on, ``heading`` its full-data result (rad).
+    """
     chunks = [(a0 - lo, b0 - lo) for a0, b0 in strides if a0 >= lo and b0 <= stop]
     if len(chunks) < 3:
         n = max(1, int(round(1.0 / float(np.median(np.diff(t))))))
@@ -108,11 +121,7 @@ def progression_heading(t, gyro, accel, bias, q_g_sensor, walking: WalkingData, 
         loo.append(drift_free_direction(v_g[keep], to_g[keep], tau[keep], centre=heading, search_deg=10.0)[0])
     d = np.angle(np.exp(1j * (np.asarray(loo) - heading)))
     sd = float(np.degrees(np.sqrt(np.mean(d ** 2)) * np.sqrt(max(1, d.size - 1)))) if d.size else 0.0
-    unc = float(np.hypot(sd, th.heading_floor_deg))
-    metrics = {"progression_s": float(t[stop - 1] - t[start]), "progression_straight_s": straight_s,
-               "progression_speed_m_s": mean_speed, "progression_drift_m_s2": float(np.linalg.norm(drift)),
-               "jackknife_sd_deg": sd, "strides_used": len(loo)}
-    return float(np.angle(np.exp(1j * heading))), unc, metrics
+    return sd, len(loo)
 
 
 def drift_free_direction(v_g, to_g, tau, centre=None, search_deg: float = 30.0) -> tuple:
