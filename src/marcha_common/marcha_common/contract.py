@@ -214,10 +214,8 @@ def joint_rotation_to_angles(joint: str, side: str, proximal_from_distal: Rotati
 
     Parameters
     ----------
-    joint : str
-        ``'hip'``, ``'knee'`` or ``'ankle'``.
-    side : str
-        ``'r'`` or ``'l'``.
+    joint, side
+        See :func:`joint_segments`.
     proximal_from_distal : Rotation, single or N
         Orientation of the distal anatomical frame in the proximal one.
 
@@ -240,15 +238,13 @@ def joint_angle_rates(joint: str, side: str, proximal_from_distal: Rotation, ome
 
     Parameters
     ----------
-    joint : str
-        ``'hip'``, ``'knee'`` or ``'ankle'``.
-    side : str
-        ``'r'`` or ``'l'``.
+    joint, side
+        See :func:`joint_segments`.
     proximal_from_distal : Rotation, single or N
         Orientation ``R`` of the distal anatomical frame in the proximal one.
-    omega_rel : array_like, shape (3,) or (N, 3)
-        Angular velocity of the distal segment relative to the proximal one, in the proximal
-        frame, rad/s (``R·w_distal - w_proximal`` for body-frame gyro rates ``w``).
+    omega_rel
+        See :func:`joint_angle_rates_at` (``R·w_distal - w_proximal`` for body-frame gyro
+        rates ``w``).
 
     Returns
     -------
@@ -263,10 +259,8 @@ def joint_angle_rates_at(joint: str, side: str, angles, omega_rel) -> np.ndarray
 
     Parameters
     ----------
-    joint : str
-        ``'hip'``, ``'knee'`` or ``'ankle'``.
-    side : str
-        ``'r'`` or ``'l'``.
+    joint, side
+        See :func:`joint_segments`.
     angles : array_like, shape (3,) or (N, 3)
         Clinical angles from :func:`joint_rotation_to_angles`, rad.
     omega_rel : array_like, shape (3,) or (N, 3)
@@ -295,10 +289,8 @@ def angles_to_joint_rotation(joint: str, side: str, angles: np.ndarray) -> Rotat
 
     Parameters
     ----------
-    joint : str
-        ``'hip'``, ``'knee'`` or ``'ankle'``.
-    side : str
-        ``'r'`` or ``'l'``.
+    joint, side
+        See :func:`joint_segments`.
     angles : ndarray, shape (3,) or (N, 3)
         Flexion, adduction, internal rotation, rad.
 
