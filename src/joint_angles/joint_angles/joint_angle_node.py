@@ -54,9 +54,9 @@ from marcha_common.messages import stamp_to_ns
 from marcha_common.rotations import xyzw_values_to_wxyz
 
 from joint_angles.core import HeadingCorrectionParameters, JointAngleEstimator
-from joint_angles.pairing import (AUTO_DEADLINE_INITIAL_S, AUTO_DEADLINE_MAX_S, AUTO_DEADLINE_MIN_S,
-                                  AUTO_DEADLINE_PERIODS, AUTO_DEADLINE_SPREADS, STAMP_JUMP_NS, TIMING_UPDATE_S,
-                                  InstantPairing, suppress_uncertain)
+from joint_angles.deadline import (AUTO_DEADLINE_INITIAL_S, AUTO_DEADLINE_MAX_S, AUTO_DEADLINE_MIN_S,
+                                   AUTO_DEADLINE_PERIODS, AUTO_DEADLINE_SPREADS, TIMING_UPDATE_S)
+from joint_angles.pairing import STAMP_JUMP_NS, InstantPairing, suppress_uncertain
 
 _DIAG_MIN_INTERVAL_S = 0.01  # recoveries reach /diagnostics at most this often
 _LAG_MEMORY_S = 1.0  # a segment that dropped a late sample this recently is "lagging"

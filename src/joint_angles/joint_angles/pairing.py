@@ -7,6 +7,8 @@ An *instant* collects at most one sample per segment whose stamps all lie within
 ``tol_ns`` (ns, sample time) of each other. A sample joins the pending instant that lacks
 its segment and whose stamp span including the sample is smallest and ``<= tol_ns``;
 otherwise it opens a new instant, kept in the pending list in order of its earliest stamp.
+The live node's :class:`InstantPairing` adds arrival times, late and absent segments; when
+its instants time out is :mod:`joint_angles.deadline`.
 """
 from __future__ import annotations
 
