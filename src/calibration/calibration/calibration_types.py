@@ -153,7 +153,8 @@ def squat_sides(segments) -> list:
 
     Parameters
     ----------
-    segments : iterable of str
+    segments
+        See :func:`required_phases`.
 
     Returns
     -------

@@ -158,8 +158,8 @@ def principal_horizontal_axis(omega_g: np.ndarray) -> tuple:
 
     Parameters
     ----------
-    omega_g : ndarray, shape (M, 3)
-        Angular velocity in ``G``, rad/s.
+    omega_g
+        See :func:`calibration.heading_geometry.horizontal_axis`.
 
     Returns
     -------

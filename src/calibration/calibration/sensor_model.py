@@ -113,10 +113,8 @@ def fit_six_position(positions, g: float = GRAVITY_M_S2, misalignment: str = "au
 
     Parameters
     ----------
-    positions : sequence of PositionStats
-        One still position per face.
-    g : float, optional
-        Local gravity, m/s².
+    positions, g
+        See :func:`fit_min_max`.
     misalignment : {'auto', 'full', 'none'}, optional
         'auto' keeps the cross-axis terms when any is larger than ``significance`` × its
         standard error (sample noise and placement scatter).

@@ -111,8 +111,8 @@ def gravity_direction_in_sensor(q: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    q : ndarray, shape (4,)
-        Unit quaternion ``q_world_sensor``, w,x,y,z.
+    q
+        See :func:`quat_to_matrix`.
 
     Returns
     -------

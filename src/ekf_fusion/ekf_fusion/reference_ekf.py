@@ -215,10 +215,8 @@ class ReferenceEkf:
 
         Parameters
         ----------
-        dt : float
-            Step, s.
-        gyro : ndarray, shape (3,)
-            Angular velocity, sensor frame, rad/s.
+        dt, gyro
+            See :meth:`predict`.
         f : ndarray, shape (3,)
             Low-passed specific force, sensor frame, m/s².
         """

@@ -294,8 +294,8 @@ class SegmentFrame:
 
         Parameters
         ----------
-        w, x, y, z : float
-            ``q_ekfworld_sensor``.
+        w, x, y, z
+            See :meth:`world_from_segment_values`.
 
         Returns
         -------

@@ -287,8 +287,8 @@ class InstantPairing(DeadlineTiming):
 
         Parameters
         ----------
-        now : float
-            Clock time, s.
+        now
+            See :meth:`next_due`.
 
         Returns
         -------
@@ -528,8 +528,8 @@ class InstantPairing(DeadlineTiming):
 
         Parameters
         ----------
-        key_ns : int
-            Instant stamp, ns.
+        key_ns
+            See :meth:`missed_after`.
 
         Returns
         -------
