@@ -68,3 +68,41 @@ def test_leg_compression_is_taken_up_by_the_loaded_leg_only():
     np.testing.assert_allclose(ankle, [0.01, 0.005, 0.0])
     np.testing.assert_allclose(hip, 0.0)
     np.testing.assert_allclose(knee, [0.005, 0.0025, 0.0])
+
+
+def _flat_foot_heading_ranges(ses, side, straight_only=True):
+    """Range (deg) of the foot's heading from foot flat to heel-off (12-40 %) of each stride."""
+    x = ses.orientation[f"foot_{side}"].apply([1.0, 0.0, 0.0])
+    heading = np.unwrap(np.arctan2(x[:, 1], x[:, 0]))
+    ic = ses.events[f"initial_contact_{side}"]
+    straight = [p for p in ses.phases if p.name == "straight"]
+    out = []
+    for a, b in zip(ic[:-1], ic[1:]):
+        if b - a > 2.0 or (straight_only and not any(p.start_s <= a and b <= p.end_s for p in straight)):
+            continue
+        idx = np.flatnonzero((ses.t >= a + 0.12 * (b - a)) & (ses.t <= a + 0.40 * (b - a)))
+        out.append(np.degrees(np.ptp(heading[idx])))
+    return np.array(out), heading
+
+
+@pytest.mark.parametrize("realism", [False, True])
+def test_flat_stance_foot_keeps_its_heading_and_turns_still_re_aim_it(walking, realism):
+    # A foot flat on the floor does not turn about the vertical (foot progression angle
+    # constant in mid stance; Perry & Burnfield 2010): the chained transverse curves alone
+    # turned it 12-14° there. Turns still happen, in swing and at push-off / heel strike.
+    from imu_driver.simulation.realism import GaitRealism
+    if realism:
+        subject = draw_subject(4)
+        ses = simulate_session(subject, rate_hz=100.0, segments=("foot_r", "foot_l"), walk_s=25.0, seed=4,
+                               realism=GaitRealism.typical(), protocol="standing_walking")
+    else:
+        _, ses = walking
+    for side in ("r", "l"):
+        ranges, heading = _flat_foot_heading_ranges(ses, side)
+        assert ranges.size >= 8, side
+        assert np.median(ranges) < 1.0 and ranges.max() < 2.0, (side, ranges)
+        # Across a walkway-end turn the foot is re-aimed by (about) the turn's angle.
+        turn = next(p for p in ses.phases if p.name == "turn")
+        before = np.interp(turn.start_s - 1.5, ses.t, heading)
+        after = np.interp(turn.end_s + 1.5, ses.t, heading)
+        assert 60.0 < abs(np.degrees(after - before)) < 200.0, side
