@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
-# The hold, in cycles of the leg's own gait phase (0 = initial contact): reached from
-# late swing through heel strike to foot flat (85 % → 8 %), held to heel-off (45 %), let go
-# through push-off and early swing (45 % → 72 %), where a turn re-aims the foot.
-HOLD_RAMP_UP = (-0.15, 0.08)
-HOLD_RAMP_DOWN = (0.45, 0.72)
+# The hold, in cycles of the leg's own gait phase (0 = initial contact): reached in
+# terminal swing (knee nearly straight) through heel strike to foot flat (92 % → 10 %),
+# held to heel-off (45 %), let go through push-off into early swing (45 % → 65 %); a turn
+# re-aims the foot in swing.
+HOLD_RAMP_UP = (-0.08, 0.10)
+HOLD_RAMP_DOWN = (0.45, 0.65)
 # The stance hip absorbs at most about this much (smooth limit, rad): beyond it (a sharp
 # turn pivoting on the stance foot) the foot turns too. Hip rotation's active range is
 # ~30-45° each way (Roach KE, Miles TP 1991, *Phys Ther* 71:656).
