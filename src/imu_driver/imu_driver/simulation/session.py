@@ -448,7 +448,8 @@ class _Motion:
         """Rotate each stance hip so the planted foot keeps its heading (:mod:`.stance`).
 
         The foot's heading in world (its x axis on the floor) as the chain puts it is
-        blended towards a constant from foot flat to heel-off (:func:`.stance.held_heading`);
+        blended towards a constant from foot flat to heel-off, the walking direction over
+        that stance (:func:`.stance.held_heading`);
         the hip's internal/external rotation of that leg is solved for it by a few
         fixed-point iterations on the uniform grid ``t`` (s, step ``dt``): a hip rotation
         turns the whole leg below it about the thigh's long axis, so the foot turns with it
@@ -468,7 +469,8 @@ class _Motion:
                 x = quat_apply(rot[f"foot_{side}"], [1.0, 0.0, 0.0])
                 heading[side] = np.unwrap(np.arctan2(x[:, 1], x[:, 0]))
             if target is None:   # from the joint curves alone
-                target = {s: held_heading(heading[s], phase_r + (0.0 if s == "r" else 0.5), env)
+                path = self.heading(t)
+                target = {s: held_heading(heading[s], phase_r + (0.0 if s == "r" else 0.5), env, path)
                           for s in ("r", "l")}
             for side in ("r", "l"):
                 # Internal rotation turns the right foot to the left (+z), the left to the right.

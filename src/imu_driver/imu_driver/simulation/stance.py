@@ -55,8 +55,13 @@ def hold_window(phase):
     return np.minimum(up, down), stance
 
 
-def held_heading(heading, phase, envelope):
+def held_heading(heading, phase, envelope, path):
     """The heading (rad) the foot should have: constant in each stance's hold, its own in swing.
+
+    The held value is the walking direction over that stance (the weighted mean of
+    ``path``): the foot is planted with the progression angle it has standing (the
+    anatomical frames are those of the standing pose), not with the sum of the independent
+    normative transverse curves, which would in-toe it by several degrees.
 
     Parameters
     ----------
@@ -66,18 +71,21 @@ def held_heading(heading, phase, envelope):
         The leg's gait phase (cycles).
     envelope : ndarray (M,)
         Gait intensity (0 standing … 1 walking): standing, nothing is held.
+    path : ndarray (M,)
+        The walking direction (rad, unwrapped; turns and curvature included).
 
     Returns
     -------
     ndarray (M,)
-        ``heading`` blended, by the hold weight, towards each stance's weighted mean
-        heading; the correction is smoothly limited to :data:`MAX_HIP_CORRECTION_RAD`.
+        ``heading`` blended, by the hold weight, towards each stance's mean walking
+        direction; the correction is smoothly limited to :data:`MAX_HIP_CORRECTION_RAD`.
     """
     weight, stance = hold_window(phase)
     weight = weight * np.clip(envelope, 0.0, 1.0)
     idx = stance - stance.min()
     total = np.bincount(idx, weights=weight)
-    mean = np.bincount(idx, weights=weight * heading) / np.maximum(total, 1e-12)
+    mean = np.bincount(idx, weights=weight * path) / np.maximum(total, 1e-12)
     correction = weight * (mean[idx] - heading)
-    lim = MAX_HIP_CORRECTION_RAD
-    return heading + lim * np.tanh(correction / lim)
+    # A soft limit that is the identity well inside it (x / (1 + |x/L|^8)^(1/8), smooth).
+    ratio = np.abs(correction) / MAX_HIP_CORRECTION_RAD
+    return heading + correction / (1.0 + ratio ** 8) ** 0.125
