@@ -442,41 +442,51 @@ class _Motion:
         self.phases.append(Phase("walk", self.walk_start, self.total_s))
         self.phases += [Phase(n, self.walk_start + s, self.walk_start + e) for n, s, e in walk_phases]
         self.progression = None  # stance-leg correction (rad), set by smooth_progression()
-        self.stance_yaw = None   # stance hip rotation per side (rad), set by hold_stance_heading()
+        self.stance_yaw = None   # stance hip and knee rotation per side (rad), set by hold_stance_heading()
 
     def hold_stance_heading(self, t, dt, iterations=HEADING_HOLD_ITERATIONS):
-        """Rotate each stance hip so the planted foot keeps its heading (:mod:`.stance`).
+        """Rotate each stance leg so the planted foot keeps its heading (:mod:`.stance`).
 
         The foot's heading in world (its x axis on the floor) as the chain puts it is
         blended towards a constant from foot flat to heel-off, the walking direction over
-        that stance (:func:`.stance.held_heading`);
-        the hip's internal/external rotation of that leg is solved for it by a few
-        fixed-point iterations on the uniform grid ``t`` (s, step ``dt``): a hip rotation
-        turns the whole leg below it about the thigh's long axis, so the foot turns with it
-        nearly one to one. The pelvis keeps turning over the stance leg, as in a real body.
-        The joint angles carry the correction, so the ground truth includes it.
+        that stance (:func:`.stance.held_heading`). The curves' transverse rotation within
+        the stance (its variation about the stance's mean) is taken up by the stance hip,
+        whose internal/external rotation is solved by a few fixed-point iterations on the
+        uniform grid ``t`` (s, step ``dt``): a hip rotation turns the whole leg below it
+        about the thigh's long axis, the foot with it nearly one to one, and the pelvis
+        keeps turning over the stance leg, as in a real body. The stance's mean offset
+        from the walking direction (the independent curves' summed mean rotation, which
+        would in-toe the foot) is taken out at the knee's tibial rotation, so thigh, shank
+        and foot keep, on average, their standing-pose headings. The joint angles carry
+        both corrections, so the ground truth includes them.
         """
         if self.walk_s <= 0:
             return
-        delta = {s: np.zeros(t.size) for s in ("r", "l")}
+        zero = np.zeros(t.size)
+        hip, knee = {s: zero for s in ("r", "l")}, {s: zero for s in ("r", "l")}
         target = None
         for _ in range(iterations + 1):
-            self.stance_yaw = {s: CubicSpline(t, d) for s, d in delta.items()}
+            self.stance_yaw = {s: (CubicSpline(t, hip[s]), CubicSpline(t, knee[s])) for s in ("r", "l")}
             pelvis, joints, env, phase_r = self.at(t)
             rot, _ = _orientations(self.subject, pelvis, joints)
             heading = {}
             for side in ("r", "l"):
                 x = quat_apply(rot[f"foot_{side}"], [1.0, 0.0, 0.0])
                 heading[side] = np.unwrap(np.arctan2(x[:, 1], x[:, 0]))
+            # Internal rotation turns the right foot to the left (+z), the left to the right.
+            sign = {"r": 1.0, "l": -1.0}
             if target is None:   # from the joint curves alone
                 path = self.heading(t)
-                target = {s: held_heading(heading[s], phase_r + (0.0 if s == "r" else 0.5), env, path)
-                          for s in ("r", "l")}
-            for side in ("r", "l"):
-                # Internal rotation turns the right foot to the left (+z), the left to the right.
-                sign = 1.0 if side == "r" else -1.0
-                delta[side] = delta[side] + sign * (target[side] - heading[side])
-        self.stance_yaw = {s: CubicSpline(t, d) for s, d in delta.items()}
+                target, own = {}, {}
+                for s in ("r", "l"):
+                    ph = phase_r + (0.0 if s == "r" else 0.5)
+                    target[s] = held_heading(heading[s], ph, env, path)
+                    own[s] = held_heading(heading[s], ph, env)
+                    knee[s] = sign[s] * (target[s] - own[s])
+                continue
+            for s in ("r", "l"):
+                hip[s] = hip[s] + sign[s] * (target[s] - heading[s])
+        self.stance_yaw = {s: (CubicSpline(t, hip[s]), CubicSpline(t, knee[s])) for s in ("r", "l")}
 
     def smooth_progression(self, t, dt, iterations=PROGRESSION_ITERATIONS):
         """Correct the stance legs so the body progresses as smoothly as a real one.
@@ -572,7 +582,9 @@ class _Motion:
                     joints[side]["hip"][:, 0] -= share * delta
             if self.stance_yaw is not None:
                 for side in ("r", "l"):
-                    joints[side]["hip"][:, 2] += self.stance_yaw[side](t)
+                    hip, knee = self.stance_yaw[side]
+                    joints[side]["hip"][:, 2] += hip(t)
+                    joints[side]["knee"][:, 2] += knee(t)
             pelvis[:, 0] += self.heading(t)
         return pelvis, joints, env, phase_r
 

@@ -55,7 +55,7 @@ def hold_window(phase):
     return np.minimum(up, down), stance
 
 
-def held_heading(heading, phase, envelope, path):
+def held_heading(heading, phase, envelope, path=None):
     """The heading (rad) the foot should have: constant in each stance's hold, its own in swing.
 
     The held value is the walking direction over that stance (the weighted mean of
@@ -71,8 +71,9 @@ def held_heading(heading, phase, envelope, path):
         The leg's gait phase (cycles).
     envelope : ndarray (M,)
         Gait intensity (0 standing … 1 walking): standing, nothing is held.
-    path : ndarray (M,)
-        The walking direction (rad, unwrapped; turns and curvature included).
+    path : ndarray (M,), optional
+        The walking direction (rad, unwrapped; turns and curvature included). None: hold
+        each stance's own mean of ``heading`` instead (the curves' mean foot rotation).
 
     Returns
     -------
@@ -84,7 +85,7 @@ def held_heading(heading, phase, envelope, path):
     weight = weight * np.clip(envelope, 0.0, 1.0)
     idx = stance - stance.min()
     total = np.bincount(idx, weights=weight)
-    mean = np.bincount(idx, weights=weight * path) / np.maximum(total, 1e-12)
+    mean = np.bincount(idx, weights=weight * (heading if path is None else path)) / np.maximum(total, 1e-12)
     correction = weight * (mean[idx] - heading)
     # A soft limit that is the identity well inside it (x / (1 + |x/L|^8)^(1/8), smooth).
     ratio = np.abs(correction) / MAX_HIP_CORRECTION_RAD
