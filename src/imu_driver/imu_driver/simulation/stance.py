@@ -4,10 +4,11 @@ A foot flat on the floor does not turn about the vertical: the foot progression 
 nearly constant through mid stance, its transverse rotation (a few degrees) happening at
 heel strike and at push-off (Perry J, Burnfield JM, *Gait Analysis*, 2nd ed. 2010, ch. 4
 and 7 on the foot rockers; Kadaba MP et al. 1990, *J Orthop Res* 8:383, foot progression
-angle; Rebula JR et al. 2013, *Gait Posture* 38:974: heel-on to heel-off the foot does not
-move). The pelvis turns over it: the stance hip rotates. Normative joint curves chained
-one on another do not know this (their transverse angles are independent means), so the
-simulator solves the stance hip's rotation for the foot's heading to hold
+angle; Rebula JR et al. 2013, *Gait Posture* 38:974: the foot stationary in mid stance,
+the basis of zero-velocity updates). The pelvis turns over it: the stance hip rotates.
+Normative joint curves chained one on another do not know this (their transverse angles
+are independent means), so the simulator solves the stance hip's rotation (and, for the
+stance's mean offset, the knee's tibial rotation) for the foot's heading to hold
 (:meth:`.session._Motion.hold_stance_heading`), with the helpers here. No rclpy or
 ``*_msgs`` import. Units: rad, cycles of the gait phase.
 """
