@@ -195,6 +195,15 @@ def test_knee_coupling_shows_in_the_ground_truth_knee():
     walk = coupled.indices(coupled.phase("walk"))
     k_on, k_off = coupled.joint_angles_3d[("knee", "r")][walk], base.joint_angles_3d[("knee", "r")][walk]
     np.testing.assert_array_equal(k_on[:, 0], k_off[:, 0])   # flexion itself unchanged
+    # In stance the planted foot's heading hold re-solves the leg's transverse rotation (the
+    # coupled tibial rotation included); in mid swing the leg hangs free: compare there.
+    t = coupled.t[walk]
+    swing = np.zeros(t.size, bool)
+    for to in coupled.events["toe_off_r"]:
+        later = coupled.events["initial_contact_r"][coupled.events["initial_contact_r"] > to]
+        if later.size:
+            swing |= (t > to + 0.05) & (t < later[0] - 0.1)
+    k_on, k_off = k_on[swing], k_off[swing]
     flexion = k_on[:, 0]
     moving = flexion > np.radians(10)
     for col, name, (lo, hi) in ((1, "knee_adduction_per_flexion", (0.02, 0.06)),
@@ -202,7 +211,7 @@ def test_knee_coupling_shows_in_the_ground_truth_knee():
         slope = np.polyfit(flexion[moving], (k_on - k_off)[moving, col], 1)[0]
         assert lo <= info[name]["r"] <= hi
         assert abs(slope - info[name]["r"]) < 0.1 * info[name]["r"], name
-    # Tibial rotation over the flexion range of gait: 5-10° more internal rotation at peak flexion.
+    # Tibial rotation over the flexion range of swing: several degrees more internal rotation at peak flexion.
     extra = np.degrees(np.ptp((k_on - k_off)[:, 2]))
     assert 3.0 < extra < 12.0, extra
     # The segment orientations carry it: the contract recovers the 3D knee from them.
