@@ -42,13 +42,13 @@ import numpy as np
 from marcha_common.contract import side_of
 from marcha_common.rotations import Rotation
 
-from .calibration_types import (GRAVITY_M_S2, PHASE_STATIC, PHASE_STATIC_END, PHASE_TRUNK_BOW, PHASE_SQUAT,
-                                abduction_phase, CalibrationError, CalibrationThresholds,
-                                AnatomicalCalibration, required_phases, squat_sides, functional_phase_of,
+from .calibration_types import (GRAVITY_M_S2, PHASE_STATIC, PHASE_STATIC_END, PHASE_TRUNK_BOW, PHASE_SQUAT,  # noqa: F401 (re-exported)
+                                abduction_phase, CalibrationError, CalibrationThresholds,  # noqa: F401 (re-exported)
+                                AnatomicalCalibration, required_phases, squat_sides, functional_phase_of,  # noqa: F401 (re-exported)
                                 _as_inputs)  # noqa: F401 (re-exported)
-from .heading_geometry import (gravity_alignment, horizontal_axis, _axis_elevation_deg, relative_heading,
+from .heading_geometry import (gravity_alignment, horizontal_axis, _axis_elevation_deg, relative_heading,  # noqa: F401 (re-exported)
                                spatial_rates, _integrate_gyro, _wrap, _weighted_heading)  # noqa: F401 (re-exported)
-from .phase_detection import (_bad_samples, stillness, _runs, _activity, _classify_movement, _is_squat,
+from .phase_detection import (_bad_samples, stillness, _runs, _activity, _classify_movement, _is_squat,  # noqa: F401 (re-exported)
                               scan_protocol, detect_phases, _check_window, _longest_still_run)  # noqa: F401 (re-exported)
 from .pelvis_calibration import (pitch_axis_heading, _level_line, hip_line_heading, _pelvis_heading)  # noqa: F401 (re-exported)
 

@@ -44,9 +44,9 @@ import numpy as np
 
 from marcha_common.rotations import quat_multiply_wxyz, rotation_from_wxyz, rotation_to_wxyz
 
-from .sensor_positions import (GRAVITY_M_S2, FACES, _AXIS, SensorCalibrationError, face_vector, face_of,
-                               PositionStats, SensorFit, still_windows, still_positions, refine_positions,
-                               one_per_face, positions_from_stream, pooled_by_face, ROLLING_QUARTER_TURNS,
+from .sensor_positions import (GRAVITY_M_S2, FACES, _AXIS, SensorCalibrationError, face_vector, face_of,  # noqa: F401 (re-exported)
+                               PositionStats, SensorFit, still_windows, still_positions, refine_positions,  # noqa: F401 (re-exported)
+                               one_per_face, positions_from_stream, pooled_by_face, ROLLING_QUARTER_TURNS,  # noqa: F401 (re-exported)
                                quarter_turn_axis, rolled_face, rolling_faces)  # noqa: F401 (re-exported)
 
 
