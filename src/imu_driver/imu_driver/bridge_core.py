@@ -265,7 +265,8 @@ class BoardStream:
                   and cal.gyro_range_dps == self.gyro_range_dps)
         if cal is not None and not usable:
             self.events.append(("calibration_mismatch",
-                                f"calibration {cal.source} was made at ±{cal.accel_range_g} g/±{cal.gyro_range_dps} °/s "
+                                f"calibration {cal.source} was made at "
+                                f"±{cal.accel_range_g} g/±{cal.gyro_range_dps} °/s "
                                 f"but the board runs ±{self.accel_range_g} g/±{self.gyro_range_dps} °/s: not applied"))
         self.calibration_applied = usable
         if self.compensate_filter_delay:
@@ -378,18 +379,26 @@ class BoardStream:
         if bool(problem) != self._drift_reported:
             self._drift_reported = bool(problem)
             self.events.append(("clock_drift", problem or f"sample clock back within ±"
-                                f"{self._sync_clock.plausible_drift_ppm:.0f} ppm ({self._sync_clock.drift_ppm:+.0f} ppm)"))
+                                f"{self._sync_clock.plausible_drift_ppm:.0f} ppm "
+                                f"({self._sync_clock.drift_ppm:+.0f} ppm)"))
         return None
 
     def _seen(self, index):
         return self._last_index is not None and index <= self._last_index
 
-    def _on_accel(self, frame, rx_time_s):
-        c = self.counters
+    def _fresh_index(self, frame):
+        """The sample index of a data ``frame``, or None (counted) when it was seen already or comes too late."""
         index = self._index_of(frame[2])
         if self._seen(index):
-            c["duplicates" if index in self._recent else "out_of_order"] += 1
+            self.counters["duplicates" if index in self._recent else "out_of_order"] += 1
             return None
+        return index
+
+    def _on_accel(self, frame, rx_time_s):
+        index = self._fresh_index(frame)
+        if index is None:
+            return None
+        c = self.counters
         if index in self._pending_accel:
             c["duplicates"] += 1
             return None
@@ -403,11 +412,10 @@ class BoardStream:
         return None
 
     def _on_gyro(self, frame, rx_time_s):
-        c = self.counters
-        index = self._index_of(frame[2])
-        if self._seen(index):
-            c["duplicates" if index in self._recent else "out_of_order"] += 1
+        index = self._fresh_index(frame)
+        if index is None:
             return None
+        c = self.counters
         pending = self._pending_accel.pop(index, None)
         if pending is None:
             c["orphan_gyro"] += 1

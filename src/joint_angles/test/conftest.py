@@ -14,6 +14,7 @@ from rclpy.node import Node
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import Imu, JointState
 
+from marcha_common.cli_testing import stop_process
 from marcha_common.testing import isolate_dds_domain
 from marcha_common.qos import DIAGNOSTICS_QOS, IMU_QOS, JOINT_ANGLES_QOS
 from marcha_common.messages import ns_to_stamp, rotation_to_quaternion_msg, stamp_to_ns
@@ -105,7 +106,8 @@ class Harness:
                 angular_velocity=None):
         msg = Imu()
         if angular_velocity is not None:
-            msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = (float(v) for v in angular_velocity)
+            msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = (
+                float(v) for v in angular_velocity)
         if orientation_cov is not None:
             msg.orientation_covariance = [float(v) for v in orientation_cov]
         ns_to_stamp(stamp_ns, msg.header.stamp)
@@ -140,13 +142,7 @@ class Harness:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         for proc in self.procs:
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=5.0)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+            stop_process(proc, 5.0)
         for node in list(self.executor.get_nodes()):
             self.executor.remove_node(node)
             node.destroy_node()

@@ -12,17 +12,15 @@ python-can's virtual bus connects buses inside one process only. With another in
 """
 import os
 
-from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, IncludeLaunchDescription, OpaqueFunction
+from launch.actions import IncludeLaunchDescription
 from launch.launch_description_sources import PythonLaunchDescriptionSource
-from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from marcha_common import launch_args
 
 ARGUMENTS = {
-    "segments": ("pelvis,thigh_r,shank_r,foot_r", "worn segments in rig order (or all, right, left)"),
-    "board_ids": ("", "board id per segment, same order (empty: pelvis 1, thigh_r 2, ... foot_l 7)"),
+    "segments": launch_args.SEGMENTS_ARGUMENT,
+    "board_ids": launch_args.BOARD_IDS_ARGUMENT,
     "interface": ("", "python-can interface (empty: socketcan, or virtual with use_sim)"),
     "channel": ("", "python-can channel (empty: can0, or marcha with use_sim)"),
     "rate_hz": ("100.0", "sample rate of the boards, Hz"),
@@ -53,7 +51,8 @@ def _composed_sim_rig(segs, ids, interface, channel, rate, arg):
     from ament_index_python.packages import get_package_share_directory
     config = os.path.join(get_package_share_directory("imu_driver"), "config")
     listeners = 3 if launch_args.flag(arg["record"], "record") else 2
-    extra = ["--sensor-calibration-dir", arg["sensor_calibration_dir"].strip()] if arg["sensor_calibration_dir"].strip() else []
+    cal_dir = arg["sensor_calibration_dir"].strip()
+    extra = ["--sensor-calibration-dir", cal_dir] if cal_dir else []
     return Node(package="validation", executable="graph", output="screen",
                 arguments=["--sim", "--stages", "rig", "--segments", ",".join(segs),
                            "--board-ids", ",".join(map(str, ids)), "--interface", interface,
@@ -64,8 +63,7 @@ def _composed_sim_rig(segs, ids, interface, channel, rate, arg):
                 parameters=[os.path.join(config, "can_bridge.yaml"), os.path.join(config, "pyboard_sim.yaml")])
 
 
-def rig_actions(context):
-    arg = {name: LaunchConfiguration(name).perform(context) for name in ARGUMENTS}
+def rig_actions(arg):
     sim = launch_args.flag(arg["use_sim"], "use_sim")
     segs = launch_args.segments(arg["segments"])
     ids = launch_args.board_ids(arg["board_ids"], segs)
@@ -99,7 +97,4 @@ def rig_actions(context):
 
 
 def generate_launch_description():
-    return LaunchDescription(
-        [DeclareLaunchArgument(name, default_value=default, description=text)
-         for name, (default, text) in ARGUMENTS.items()]
-        + [OpaqueFunction(function=rig_actions)])
+    return launch_args.launch_description(ARGUMENTS, rig_actions)

@@ -11,7 +11,6 @@ import pytest
 import rclpy
 import yaml
 from geometry_msgs.msg import QuaternionStamped
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, JointState
@@ -19,25 +18,11 @@ from std_msgs.msg import String
 
 from diagnostic_msgs.msg import DiagnosticArray
 
+from marcha_common.testing import spin_until
 from marcha_common.qos import CALIBRATION_QOS, DIAGNOSTICS_QOS, IMU_QOS, JOINT_ANGLES_QOS
 from marcha_common.parameters import ParameterError
 from validation.bag_reader import BagReader
 from validation.record import RecorderNode
-
-
-@pytest.fixture
-def ctx():
-    c = Context()
-    rclpy.init(context=c)
-    yield c
-    rclpy.shutdown(context=c)
-
-
-def spin_until(executor, cond, timeout_s):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end and not cond():
-        executor.spin_once(timeout_sec=0.02)
-    return cond()
 
 
 def make_imu(i, frame="pelvis_imu"):
@@ -63,7 +48,8 @@ def test_records_live_topics_readable_by_rosbags_and_mcap(ctx, tmp_path):
     other_pub = src.create_publisher(String, "/chatter", 10)
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     # a best-effort publisher: a reliable reader would never match it, the recorder adapts
-    be_pub = src.create_publisher(Imu, "/foot_r/imu/data", QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    be_pub = src.create_publisher(Imu, "/foot_r/imu/data",
+                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
     cal = QuaternionStamped()
     cal.header.frame_id = "pelvis"
     cal.quaternion.z, cal.quaternion.w = 0.6, 0.8
@@ -98,7 +84,7 @@ def test_records_live_topics_readable_by_rosbags_and_mcap(ctx, tmp_path):
     ts = get_typestore(Stores.ROS2_JAZZY)
     with AnyReader([bag], default_typestore=ts) as ar:
         by_topic = {}
-        for c, t, d in ar.messages():
+        for c, _t, d in ar.messages():
             by_topic.setdefault(c.topic, []).append(ar.deserialize(d, c.msgtype))
         qos = {c.topic: c.ext.offered_qos_profiles for c in ar.connections}
     assert "/chatter" not in by_topic
