@@ -9,7 +9,7 @@ the basis of zero-velocity updates). The pelvis turns over it: the stance hip ro
 Normative joint curves chained one on another do not know this (their transverse angles
 are independent means), so the simulator solves the stance hip's rotation (and, for the
 stance's mean offset, the knee's tibial rotation) for the foot's heading to hold
-(:meth:`.session._Motion.hold_stance_heading`), with the helpers here. No rclpy or
+(:meth:`.motion._Motion.hold_stance_heading`), with the helpers here. No rclpy or
 ``*_msgs`` import. Units: rad, cycles of the gait phase.
 """
 from __future__ import annotations
