@@ -5,10 +5,11 @@ nearly constant through mid stance, its transverse rotation (a few degrees) happ
 heel strike and at push-off (Perry J, Burnfield JM, *Gait Analysis*, 2nd ed. 2010, ch. 4
 and 7 on the foot rockers; Kadaba MP et al. 1990, *J Orthop Res* 8:383, foot progression
 angle; Rebula JR et al. 2013, *Gait Posture* 38:974: the foot stationary in mid stance,
-the basis of zero-velocity updates). The pelvis turns over it: the stance hip rotates.
-Normative joint curves chained one on another do not know this (their transverse angles
-are independent means), so the simulator solves the stance hip's rotation (and, for the
-stance's mean offset, the knee's tibial rotation) for the foot's heading to hold
+the basis of zero-velocity updates). The leg turns over it: the shank rotates on the
+planted foot at the ankle (subtalar joint). Normative joint curves chained one on another
+do not know this (their transverse angles are independent means), so the simulator solves
+the stance ankle's rotation (and, for the stance's mean offset, the knee's tibial
+rotation) for the foot's heading to hold
 (:meth:`.motion._Motion.hold_stance_heading`), with the helpers here. No rclpy or
 ``*_msgs`` import. Units: rad, cycles of the gait phase.
 """
@@ -22,10 +23,9 @@ import numpy as np
 # re-aims the foot in swing.
 HOLD_RAMP_UP = (-0.08, 0.10)
 HOLD_RAMP_DOWN = (0.45, 0.65)
-# The stance hip absorbs at most about this much (smooth limit, rad): beyond it (a sharp
-# turn pivoting on the stance foot) the foot turns too. Hip rotation's active range is
-# ~30-45° each way (Roach KE, Miles TP 1991, *Phys Ther* 71:656).
-MAX_HIP_CORRECTION_RAD = np.radians(30.0)
+# The stance leg turns over the planted foot by at most about this much (smooth limit,
+# rad): beyond it (a sharp turn pivoting on the stance foot) the foot turns too.
+MAX_STANCE_CORRECTION_RAD = np.radians(30.0)
 
 
 def _smoothstep(u):
@@ -80,7 +80,7 @@ def held_heading(heading, phase, envelope, path=None):
     -------
     ndarray (M,)
         ``heading`` blended, by the hold weight, towards each stance's mean walking
-        direction; the correction is smoothly limited to :data:`MAX_HIP_CORRECTION_RAD`.
+        direction; the correction is smoothly limited to :data:`MAX_STANCE_CORRECTION_RAD`.
     """
     weight, stance = hold_window(phase)
     weight = weight * np.clip(envelope, 0.0, 1.0)
@@ -89,5 +89,5 @@ def held_heading(heading, phase, envelope, path=None):
     mean = np.bincount(idx, weights=weight * (heading if path is None else path)) / np.maximum(total, 1e-12)
     correction = weight * (mean[idx] - heading)
     # A soft limit that is the identity well inside it (x / (1 + |x/L|^8)^(1/8), smooth).
-    ratio = np.abs(correction) / MAX_HIP_CORRECTION_RAD
+    ratio = np.abs(correction) / MAX_STANCE_CORRECTION_RAD
     return heading + correction / (1.0 + ratio ** 8) ** 0.125
