@@ -85,6 +85,13 @@ def _flat_foot_heading_ranges(ses, side, straight_only=True):
     return np.array(out), heading
 
 
+def _stride_mean_change(ses, heading, t0, t1):
+    """Change (deg) of ``heading`` (rad, unwrapped) averaged over a stride from ``t0`` to ``t1``."""
+    half = 0.5 * ses.subject.gait.stride_time_s
+    mean = [np.mean(heading[(ses.t >= t - half) & (ses.t <= t + half)]) for t in (t0, t1)]
+    return float(np.degrees(mean[1] - mean[0]))
+
+
 @pytest.mark.parametrize("realism", [False, True])
 def test_flat_stance_foot_keeps_its_heading_and_turns_still_re_aim_it(walking, realism):
     # A foot flat on the floor does not turn about the vertical (foot progression angle
@@ -93,7 +100,7 @@ def test_flat_stance_foot_keeps_its_heading_and_turns_still_re_aim_it(walking, r
     from imu_driver.simulation.realism import GaitRealism
     if realism:
         subject = draw_subject(4)
-        ses = simulate_session(subject, rate_hz=100.0, segments=("foot_r", "foot_l"), walk_s=25.0, seed=4,
+        ses = simulate_session(subject, rate_hz=100.0, segments=("pelvis", "foot_r", "foot_l"), walk_s=25.0, seed=4,
                                realism=GaitRealism.typical(), protocol="standing_walking")
     else:
         _, ses = walking
@@ -101,8 +108,14 @@ def test_flat_stance_foot_keeps_its_heading_and_turns_still_re_aim_it(walking, r
         ranges, heading = _flat_foot_heading_ranges(ses, side)
         assert ranges.size >= 8, side
         assert np.median(ranges) < 1.0 and ranges.max() < 2.0, (side, ranges)
-        # Across a walkway-end turn the foot is re-aimed by (about) the turn's angle.
+        # Across a walkway-end turn the foot is re-aimed as the body turns: its heading
+        # averaged over a stride changes as the pelvis's does (the turn's angle plus the
+        # path's curvature either side; each one's oscillation in the stride averaged out).
         turn = next(p for p in ses.phases if p.name == "turn")
-        before = np.interp(turn.start_s - 1.5, ses.t, heading)
-        after = np.interp(turn.end_s + 1.5, ses.t, heading)
-        assert 60.0 < abs(np.degrees(after - before)) < 200.0, side
+        x = ses.orientation["pelvis"].apply([1.0, 0.0, 0.0])
+        pelvis = np.unwrap(np.arctan2(x[:, 1], x[:, 0]))
+        t_before, t_after = turn.start_s - 1.5, turn.end_s + 1.5
+        foot_turn = _stride_mean_change(ses, heading, t_before, t_after)
+        body_turn = _stride_mean_change(ses, pelvis, t_before, t_after)
+        assert abs(body_turn) > 60.0
+        assert abs(foot_turn - body_turn) < 4.0, (side, foot_turn, body_turn)
