@@ -34,7 +34,7 @@ from .subject import Subject
 # by the stance-leg correction (:meth:`_Motion.smooth_progression`).
 PROGRESSION_SMOOTHING_S = 0.2
 PROGRESSION_ITERATIONS = 3
-# Fixed-point iterations of the stance ankle rotation that holds the planted foot's heading.
+# Fixed-point iterations of the stance knee rotation that holds the planted foot's heading.
 HEADING_HOLD_ITERATIONS = 3
 STATIC_S = 5.0
 STILL_AFTER_ABDUCTION_S = 2.0
@@ -289,33 +289,34 @@ class _Motion:
         self.phases.append(Phase("walk", self.walk_start, self.total_s))
         self.phases += [Phase(n, self.walk_start + s, self.walk_start + e) for n, s, e in walk_phases]
         self.progression = None  # stance-leg correction (rad), set by smooth_progression()
-        self.stance_yaw = None   # stance ankle and knee rotation per side (rad), set by hold_stance_heading()
+        self.stance_yaw = None   # stance knee rotation (turn, mean offset) per side (rad), set by hold_stance_heading()
 
     def hold_stance_heading(self, t, dt, iterations=HEADING_HOLD_ITERATIONS):
         """Rotate each stance leg so the planted foot keeps its heading (:mod:`.stance`).
 
         The foot's heading in world (its x axis on the floor) as the chain puts it is
         blended towards a constant from foot flat to heel-off, the walking direction over
-        that stance (:func:`.stance.held_heading`). The curves' transverse rotation within
-        the stance (its variation about the stance's mean) is taken up at the ankle, whose
-        rotation about the foot's vertical axis is solved by a few fixed-point
-        iterations on the uniform grid ``t`` (s, step ``dt``): the shank turns over the
-        planted foot (the subtalar joint's share of the leg's transverse rotation), while
-        pelvis, thigh and shank move exactly as the curves say. A correction higher up the
-        chain would swing the flexed stance leg about the thigh's long axis and throw the
+        that stance (:func:`.stance.held_heading`), by the knee's tibial rotation: the
+        rotation of the shank about its own long axis, which leaves the ankle where it is
+        and turns the foot with the shank. The curves' transverse rotation within the
+        stance (its variation about the stance's mean) is solved by a few fixed-point
+        iterations on the uniform grid ``t`` (s, step ``dt``): the thigh turns over the
+        planted shank and foot (the stance knee's axial rotation, which real knees couple
+        to flexion), while pelvis and thigh move exactly as the curves say. A hip rotation
+        instead would swing the flexed stance leg about the thigh's long axis and throw the
         pelvis sideways three times a stride. The stance's mean offset from the walking
         direction (the independent curves' summed mean rotation, which would in-toe the
-        foot) is taken out at the knee's tibial rotation, so thigh, shank and foot keep, on
-        average, their standing-pose headings. The joint angles carry both corrections, so
-        the ground truth includes them.
+        foot) is taken out the same way, so thigh, shank and foot keep, on average, their
+        standing-pose headings. The joint angles carry both corrections, so the ground
+        truth includes them.
         """
         if self.walk_s <= 0:
             return
         zero = np.zeros(t.size)
-        ankle, knee = {s: zero for s in ("r", "l")}, {s: zero for s in ("r", "l")}
+        turn, offset = {s: zero for s in ("r", "l")}, {s: zero for s in ("r", "l")}
         target = None
         for _ in range(iterations + 1):
-            self.stance_yaw = {s: (CubicSpline(t, ankle[s]), CubicSpline(t, knee[s])) for s in ("r", "l")}
+            self.stance_yaw = {s: (CubicSpline(t, turn[s]), CubicSpline(t, offset[s])) for s in ("r", "l")}
             pelvis, joints, env, phase_r = self.at(t)
             rot, _ = _orientations(self.subject, pelvis, joints)
             heading = {}
@@ -331,11 +332,11 @@ class _Motion:
                     ph = phase_r + (0.0 if s == "r" else 0.5)
                     target[s] = held_heading(heading[s], ph, env, path)
                     own[s] = held_heading(heading[s], ph, env)
-                    knee[s] = sign[s] * (target[s] - own[s])
+                    offset[s] = sign[s] * (target[s] - own[s])
                 continue
             for s in ("r", "l"):
-                ankle[s] = ankle[s] + sign[s] * (target[s] - heading[s])
-        self.stance_yaw = {s: (CubicSpline(t, ankle[s]), CubicSpline(t, knee[s])) for s in ("r", "l")}
+                turn[s] = turn[s] + sign[s] * (target[s] - heading[s])
+        self.stance_yaw = {s: (CubicSpline(t, turn[s]), CubicSpline(t, offset[s])) for s in ("r", "l")}
 
     def smooth_progression(self, t, dt, iterations=PROGRESSION_ITERATIONS):
         """Correct the stance legs so the body progresses as smoothly as a real one.
@@ -430,9 +431,9 @@ class _Motion:
                     joints[side]["hip"][:, 0] -= share * delta
             if self.stance_yaw is not None:
                 for side in ("r", "l"):
-                    ankle, knee = self.stance_yaw[side]
-                    joints[side]["ankle"][:, 2] += ankle(t)
-                    joints[side]["knee"][:, 2] += knee(t)
+                    turn, offset = self.stance_yaw[side]
+                    joints[side]["knee"][:, 2] += turn(t)
+                    joints[side]["knee"][:, 2] += offset(t)
             pelvis[:, 0] += self.heading(t)
         return pelvis, joints, env, phase_r
 

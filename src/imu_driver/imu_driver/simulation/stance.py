@@ -5,11 +5,9 @@ nearly constant through mid stance, its transverse rotation (a few degrees) happ
 heel strike and at push-off (Perry J, Burnfield JM, *Gait Analysis*, 2nd ed. 2010, ch. 4
 and 7 on the foot rockers; Kadaba MP et al. 1990, *J Orthop Res* 8:383, foot progression
 angle; Rebula JR et al. 2013, *Gait Posture* 38:974: the foot stationary in mid stance,
-the basis of zero-velocity updates). The leg turns over it: the shank rotates on the
-planted foot at the ankle (subtalar joint). Normative joint curves chained one on another
-do not know this (their transverse angles are independent means), so the simulator solves
-the stance ankle's rotation (and, for the stance's mean offset, the knee's tibial
-rotation) for the foot's heading to hold
+the basis of zero-velocity updates). The leg turns over it. Normative joint curves
+chained one on another do not know this (their transverse angles are independent means),
+so the simulator solves the stance knee's tibial rotation for the foot's heading to hold
 (:meth:`.motion._Motion.hold_stance_heading`), with the helpers here. No rclpy or
 ``*_msgs`` import. Units: rad, cycles of the gait phase.
 """
