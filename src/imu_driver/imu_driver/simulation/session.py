@@ -137,7 +137,9 @@ def simulate_session(subject: Subject, rate_hz: float = 100.0, segments=RIGHT_LE
     # Pelvis trajectory on the coarse grid.
     dt_c = 1.0 / TRAJECTORY_RATE_HZ
     tc = np.arange(-0.5, total_s + 0.5 + dt_c, dt_c)
+    motion.hold_stance_heading(tc, dt_c)
     motion.smooth_progression(tc, dt_c)
+    motion.hold_stance_heading(tc, dt_c)
     pelvis_c, joints_c, env_c, phase_c = motion.at(tc)
     rot_c, rel_c = _orientations(subject, pelvis_c, joints_c)
     traj_c = _pelvis_trajectory(subject, rot_c, rel_c, dt_c, _load_share_r(phase_c), np.clip(env_c, 0.0, 1.0),
