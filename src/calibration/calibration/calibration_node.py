@@ -41,7 +41,7 @@ from std_srvs.srv import Trigger
 
 from marcha_common.contract import (RIGHT_LEG_SEGMENTS, TOPIC_CALIBRATION, TOPIC_IMU_RAW, check_segment,
                                     imu_frame)
-from marcha_common.cli_args import ignore_sigint, sigint_blocked
+from marcha_common.cli_args import CliError, check_writable_file, ignore_sigint, sigint_blocked
 from marcha_common.qos import CALIBRATION_QOS, IMU_QOS
 from marcha_common.diagnostics import DiagnosticsPublisher
 from marcha_common.parameters import ParameterError, declare, refuse_read_only_changes
@@ -143,6 +143,11 @@ class CalibrationNode(Node):
                              "calibration/start_<phase> services.", read_only=True, choices=MODES)
         self._session_path = declare(self, "session_file", "", "YAML to write a passing calibration to and to "
                                      "reload on start ('' = neither).", read_only=True)
+        if self._session_path:      # found now, not after the whole protocol
+            try:
+                check_writable_file(self._session_path, "parameter 'session_file'", overwrite=True)
+            except CliError as exc:
+                raise ParameterError(str(exc)) from None
         self._period_s = declare(self, "detection_period_s", 0.5, "How often (s) the buffered data are scanned.",
                                  min_value=0.05, max_value=10.0, read_only=True)
         self._max_buffer_s = declare(self, "max_buffer_s", 300.0, "Longest protocol kept (s); older samples "

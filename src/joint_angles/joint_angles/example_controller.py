@@ -24,19 +24,18 @@ after ``--count`` messages or ``--timeout`` seconds.
 """
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
 
 import rclpy
 from rclpy.node import Node
-from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import JointState
 
-from marcha_common.contract import TOPIC_JOINT_ANGLES, TOPIC_JOINT_ANGLES_UNCERTAINTY
+from marcha_common import cli_args
+from marcha_common.contract import JOINT_NAMES, TOPIC_JOINT_ANGLES, TOPIC_JOINT_ANGLES_UNCERTAINTY
 from marcha_common.qos import CONTROLLER_QOS
-from marcha_common.ros_startup import default_environment
+from marcha_common.ros_startup import default_environment, init_ros, split_ros_args
 from marcha_common.fastpath import prepare_for_streaming
 from marcha_common.messages import stamp_to_ns
 
@@ -115,18 +114,29 @@ class ExampleController(Node):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--count", type=int, default=0, help="exit after this many messages (0: never)")
-    parser.add_argument("--timeout", type=float, default=0.0, help="exit after this many seconds (0: never)")
-    parser.add_argument("--joint", default="knee_flexion_r", help="joint the controller tracks")
-    parser.add_argument("--max-age", type=float, default=0.05,
+    """Console entry point (exits 0 when angles arrived, 1 when none did, 2 for bad input)."""
+    return cli_args.run_cli(_main, argv)
+
+
+def build_parser() -> cli_args.ArgumentParser:
+    """The controller's command line (its values checked by :mod:`marcha_common.cli_args`)."""
+    parser = cli_args.ArgumentParser(prog="example_controller", description=__doc__.splitlines()[0])
+    parser.add_argument("--count", type=cli_args.bounded_int(0, 10 ** 9), default=0,
+                        help="exit after this many messages (0: never)")
+    parser.add_argument("--timeout", type=cli_args.duration_s(allow_zero=True), default=0.0,
+                        help="exit after this many seconds (0: never)")
+    parser.add_argument("--joint", default="knee_flexion_r", choices=JOINT_NAMES, metavar="JOINT",
+                        help="joint the controller tracks (a contract joint name)")
+    parser.add_argument("--max-age", type=cli_args.duration_s(hi=60.0, allow_zero=True), default=0.05,
                         help="hold an angle stamped longer ago than this (s; 0: no age check)")
-    args_in = sys.argv[1:] if argv is None else list(argv)
-    args = parser.parse_args(remove_ros_args(["prog"] + args_in)[1:])
-    if not (args.max_age >= 0.0 and math.isfinite(args.max_age)):
-        parser.error(f"--max-age must be a finite number >= 0, got {args.max_age}")
+    return parser
+
+
+def _main(argv) -> int:
+    own, ros = split_ros_args(["example_controller"] + (sys.argv[1:] if argv is None else list(argv)))
+    args = build_parser().parse_args(own)
     default_environment()
-    rclpy.init(args=["prog"] + args_in)
+    init_ros(ros, signal_handlers=False)     # a bad ROS argument: one line, exit 2
     node = ExampleController(args.joint, args.max_age)
     start = time.monotonic()
     # A full garbage collection of everything start-up built, and rclpy's first warning,

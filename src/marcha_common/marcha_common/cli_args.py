@@ -59,7 +59,7 @@ import traceback
 
 from .cli_checks import (  # noqa: F401 - re-exported: one import for every command
     DEFAULT_TEXT_MAX_BYTES, SEED_MAX, CliError, bounded_int, check_range, check_readable_file,
-    check_writable_dir, check_writable_file, duration_s, finite_float, keyed, name_list,
+    check_writable_dir, check_writable_file, duration_s, output_dir, finite_float, keyed, name_list,
     read_text_file, read_yaml_file, readable_file, readable_text_file, rate_hz, seed,
     writable_dir, writable_file)
 from .cli_checks import _one_line
@@ -327,5 +327,5 @@ def _flush_quietly():
 __all__ = ["CliError", "ArgumentParser", "run_cli", "check_range", "finite_float", "bounded_int", "duration_s",
            "rate_hz", "seed", "keyed", "name_list", "readable_file", "readable_text_file", "writable_file",
            "writable_dir", "check_readable_file", "read_text_file", "read_yaml_file", "check_writable_file",
-           "check_writable_dir", "ignore_sigint", "sigint_blocked", "console_main", "describe_unexpected",
+           "check_writable_dir", "output_dir", "ignore_sigint", "sigint_blocked", "console_main", "describe_unexpected",
            "debug_enabled", "DEBUG_ENV", "SEED_MAX", "DEFAULT_TEXT_MAX_BYTES"]

@@ -32,13 +32,16 @@ writable_file(overwrite=False) / writable_dir(exists_ok=False)
 The same checks are plain functions for code that gets paths elsewhere (a node's
 parameter, a YAML manifest): :func:`check_readable_file`, :func:`read_text_file`,
 :func:`read_yaml_file`, :func:`check_writable_file`, :func:`check_writable_dir`. They
-raise :class:`CliError`.
+raise :class:`CliError`. :func:`output_dir` creates an output folder for the work inside a
+``with`` block and removes it again when that work fails.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import shutil
 import threading
 
 DEFAULT_TEXT_MAX_BYTES = 64 * 1024 * 1024
@@ -280,6 +283,35 @@ def check_writable_dir(path, what="output folder", exists_ok=False, create=False
     return path
 
 
+@contextlib.contextmanager
+def output_dir(path, what="output folder"):
+    """Context manager: the output folder ``path``, checked and created (an existing one is
+    kept); if the work inside fails or is interrupted, a folder made here is removed again
+    with what was written into it, so a refused command leaves nothing behind.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The folder.
+    what : str
+        Its name in the error message (``"--out"``).
+
+    Yields
+    ------
+    str
+        ``path``.
+    """
+    path = os.fspath(path)
+    existed = os.path.lexists(path)
+    check_writable_dir(path, what, exists_ok=True, create=True)
+    try:
+        yield path
+    except BaseException:
+        if not existed:
+            shutil.rmtree(path, ignore_errors=True)
+        raise
+
+
 def readable_file(max_bytes=None):
     """argparse type: an existing regular file at most ``max_bytes``."""
     return _type(lambda p: check_readable_file(p, "file", max_bytes), "file")
@@ -306,4 +338,4 @@ def writable_dir(exists_ok=False):
 __all__ = ["CliError", "check_range", "finite_float", "bounded_int", "duration_s", "rate_hz", "seed", "keyed",
            "name_list", "readable_file", "readable_text_file", "writable_file", "writable_dir",
            "check_readable_file", "read_text_file", "read_yaml_file", "check_writable_file",
-           "check_writable_dir", "DEFAULT_TEXT_MAX_BYTES", "SEED_MAX"]
+           "check_writable_dir", "output_dir", "DEFAULT_TEXT_MAX_BYTES", "SEED_MAX"]

@@ -118,6 +118,8 @@ def _load_inputs(estimate, reference, reference_format, maps, time_col, time_sca
         raise CompareError(str(exc)) from None
     for series, what in ((est, "estimate"), (ref, "reference")):
         partial_reasons += inputs.unit_suspects(series, what, warnings)
+    if not partial_reasons:
+        partial_reasons += inputs.unit_mismatches(est, ref, warnings)
     for flag, partial in getattr(est, "recording_flags", ()):
         warnings.append(f"{est.source}: {flag}")
         if partial:
@@ -502,13 +504,12 @@ def _main(args) -> int:
         if ns.map_file:
             file_maps, time_col, time_scale = load_map_file(ns.map_file)
             maps = file_maps + maps
-        cli_args.check_writable_dir(ns.out, "--out", exists_ok=True, create=True)  # before the work
-        summary = run_compare(ns.estimate, ns.reference, ns.out, reference_format=ns.format, lag_s=ns.lag,
-                              joints=ns.joints,
-                              segments_gyro=ns.gait_segment, maps=maps, max_lag_s=ns.max_lag, rate_hz=ns.rate,
-                              time_col=time_col, time_scale=time_scale, figures=not ns.no_figures,
-                              lag_joints=ns.lag_joints,
-                              gyro_bag=ns.gyro_bag, align_starts=ns.align_starts, drift_ppm=ns.drift)
+        with cli_args.output_dir(ns.out, "--out"):     # checked before the work, removed if it fails
+            summary = run_compare(ns.estimate, ns.reference, ns.out, reference_format=ns.format, lag_s=ns.lag,
+                                  joints=ns.joints, segments_gyro=ns.gait_segment, maps=maps,
+                                  max_lag_s=ns.max_lag, rate_hz=ns.rate, time_col=time_col,
+                                  time_scale=time_scale, figures=not ns.no_figures, lag_joints=ns.lag_joints,
+                                  gyro_bag=ns.gyro_bag, align_starts=ns.align_starts, drift_ppm=ns.drift)
     except _EXPECTED + (cli_args.CliError,) as exc:
         print(f"compare: error: {exc}", file=sys.stderr)
         return 2

@@ -69,6 +69,29 @@ def unit_suspects(series, what: str, warnings: list) -> list:
     return out
 
 
+
+UNIT_RATIO = 20.0   # ranges this many times apart: one recording's unit is wrong (rad vs deg is 57.3)
+
+
+def unit_mismatches(est, ref, warnings: list) -> list:
+    """PARTIAL reasons for joints whose ranges in the two recordings differ by more than
+    :data:`UNIT_RATIO` times (as read): one of them is in radians labelled degrees (or the
+    other way round). The warning that says so is added to ``warnings``."""
+    out = []
+    for joint in sorted(set(est.angles) & set(ref.angles)):
+        ranges = []
+        for x in (est.angles[joint], ref.angles[joint]):
+            fin = np.asarray(x)[np.isfinite(x)]
+            ranges.append(math.degrees(float(fin.max() - fin.min())) if fin.size >= 10 else math.nan)
+        r_est, r_ref = ranges
+        if not (r_est > 0.1 and r_ref > 0.1) or max(r_est, r_ref) < UNIT_RATIO * min(r_est, r_ref):
+            continue
+        col = ref.columns.get(joint, joint)
+        warnings.append(f"{ref.source}: {joint} ({col}) spans {r_ref:.2f}°, the estimate {r_est:.2f}°: one of "
+                        f"the two units is probably wrong (a '(deg)' header on radians, or the reverse)")
+        out.append(f"{joint}: reference range {r_ref:.2f}° against the estimate's {r_est:.2f}° (unit mistake?)")
+    return out
+
 def check_time_base(t, source: str, what: str) -> float:
     """Median sample rate (Hz) of the stamps ``t`` (s, (N,) increasing) of ``source``.
 

@@ -10,6 +10,7 @@ parameter is.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 
 from marcha_common import contract
@@ -29,6 +30,18 @@ def _node_factories(segments):
         yield f"/{seg}/ekf_node", lambda ctx, seg=seg: EkfNode(namespace=seg, context=ctx)
     yield "/calibration_node", lambda ctx: CalibrationNode(start_worker=False, context=ctx)
     yield "/joint_angle_node", lambda ctx: JointAngleNode(context=ctx)
+
+
+@contextlib.contextmanager
+def _quiet_logger(node_name):
+    """The logger of the node ``node_name`` (``/pelvis/ekf_node``) at ERROR while it is built."""
+    import rclpy.logging
+    logger = node_name.strip("/").replace("/", ".")
+    rclpy.logging.set_logger_level(logger, rclpy.logging.LoggingSeverity.ERROR)
+    try:
+        yield
+    finally:
+        rclpy.logging.set_logger_level(logger, rclpy.logging.LoggingSeverity.UNSET)
 
 
 def check_parameters_file(path, segments=None) -> None:
@@ -67,7 +80,8 @@ def check_parameters_file(path, segments=None) -> None:
         declared, unknown_of = set(), {}
         for name, factory in _node_factories(segments):
             try:
-                node = build_node(lambda factory=factory: factory(ctx))
+                with _quiet_logger(name):       # a check, not a start: the nodes' start-up lines stay out
+                    node = build_node(lambda factory=factory: factory(ctx))
             except ParameterError as exc:
                 raise ParametersFileError(f"--params-file {path}: node {name}: {exc}") from None
             try:

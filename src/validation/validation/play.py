@@ -110,7 +110,7 @@ class BagPlayer:
 
     def _check_remap(self, available) -> None:
         """Every remap names a recorded topic and a valid new name that no other played
-        topic of another type already has (ValueError otherwise)."""
+        topic has: two recorded streams are never merged on one topic (ValueError otherwise)."""
         from rclpy.validate_full_topic_name import validate_full_topic_name
         from rclpy.exceptions import InvalidTopicNameException
         for old, new in self.remap.items():
@@ -121,12 +121,15 @@ class BagPlayer:
             except InvalidTopicNameException as exc:
                 reason = str(exc).splitlines()[0].replace("Invalid topic name: ", "").rstrip(":")
                 raise ValueError(f"remap {old}:={new}: invalid topic name ({reason})") from None
-        published = {}
+        published = {}     # published name -> recorded name
         for name in self.topics:
-            out, typ = self.remap.get(name, name), available[name].type
-            if published.get(out, typ) != typ:
-                raise ValueError(f"remap onto {out}: it would carry both {published[out]} and {typ}")
-            published[out] = typ
+            out = self.remap.get(name, name)
+            other = published.setdefault(out, name)
+            if other != name:
+                kinds = (f"both {available[other].type} and {available[name].type}"
+                         if available[other].type != available[name].type else "two streams")
+                raise ValueError(f"remap onto {out}: it would carry {kinds} ({other} and {name}); "
+                                 f"remap one of them elsewhere or leave it out with --topics")
 
     def stop(self) -> None:
         self._stop = True

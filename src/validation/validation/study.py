@@ -31,6 +31,7 @@ no trial could be compared), with one line on stderr.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing
 import os
@@ -342,10 +343,10 @@ def _main(args) -> int:
     except SystemExit as exc:
         return int(exc.code or 0)
     try:
-        if ns.out is not None:
-            cli_args.check_writable_dir(ns.out, "--out", exists_ok=True, create=True)  # before the work
-        study = run_study(ns.dir, ns.out, manifest=ns.manifest, jobs=ns.jobs, figures=not ns.no_figures,
-                          progress=_print_progress)
+        out = cli_args.output_dir(ns.out, "--out") if ns.out is not None else contextlib.nullcontext()
+        with out:                                      # checked before the work, removed if it fails
+            study = run_study(ns.dir, ns.out, manifest=ns.manifest, jobs=ns.jobs, figures=not ns.no_figures,
+                              progress=_print_progress)
     except (StudyError, cli_args.CliError) as exc:
         print(f"study: error: {exc}", file=sys.stderr)
         return 2
