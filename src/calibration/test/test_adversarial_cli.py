@@ -13,6 +13,8 @@ CASES = [
     ("calibration_node", ["-p", "detection_period_s:=.nan"], "detection_period_s"),
     ("calibration_node", ["-p", "mode:=sideways"], "mode"),
     ("calibration_node", ["-p", "no_such_parameter:=1"], "no_such_parameter"),
+    ("calibration_node", ["-p", "session_file:=/proc/marcha_session.yaml"], "session_file"),
+    ("calibration_node", ["-p", "session_file:=/nonexistent/session.yaml"], "session_file"),
     ("sensor_calibration", ["-p", "output_dir:=/nonexistent/boards"], "output_dir"),
     ("sensor_calibration", ["-p", "output_dir:=/proc"], "output_dir"),
     ("sensor_calibration", ["-p", "hold_s:=abc"], "hold_s"),
@@ -30,6 +32,11 @@ def test_output_dir_that_is_a_file_is_refused_at_start(tmp_path):
     f.write_text("x")
     assert_refused(run(command("calibration", "sensor_calibration", "--ros-args", "-p", f"output_dir:={f}")),
                    "output_dir")
+
+
+def test_session_file_that_is_a_folder_is_refused_at_start(tmp_path):
+    assert_refused(run(command("calibration", "calibration_node", "--ros-args", "-p", f"session_file:={tmp_path}")),
+                   "session_file", "is a directory")
 
 
 def test_binary_session_file_is_reported_not_a_traceback(tmp_path):

@@ -15,6 +15,23 @@ CASES = [
 ]
 
 
+CONTROLLER_CASES = [
+    (["--ros-args", "-p", "x:="], "ROS arguments"),
+    (["--ros-args", "--params-file", "/nonexistent/p.yaml"], "no such file"),
+    (["--count", "-1"], "--count"),
+    (["--count", "1.5"], "--count"),
+    (["--timeout", "nan"], "--timeout"),
+    (["--max-age", "-0.1"], "--max-age"),
+    (["--max-age", "inf"], "--max-age"),
+    (["--joint", "knee"], "--joint"),
+]
+
+
+@pytest.mark.parametrize("args, needle", CONTROLLER_CASES)
+def test_example_controller_refuses_in_one_line(args, needle):
+    assert_refused(run(command("joint_angles", "example_controller", *args), timeout=60), needle)
+
+
 @pytest.mark.parametrize("params, needle", CASES)
 def test_bad_start_refused_in_one_line(params, needle):
     assert_refused(run(command("joint_angles", "joint_angle_node", "--ros-args", *params), timeout=60), needle)

@@ -278,6 +278,14 @@ def run_cli(main, argv=None, expected=(), interrupt_grace_s: float = 1.0, exit_p
         if watchdog is not None:
             signal.signal(signal.SIGINT, signal.default_int_handler)
         return code
+    if code == EXIT_INTERRUPTED and not debug:
+        # The command has cleaned up (its finally blocks ran on the way out); tearing the
+        # interpreter down (freeing every array of a long run) can take seconds more.
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        os._exit(code)
     sys.exit(code)
 
 

@@ -195,3 +195,25 @@ def test_refusal_helper_counts_lines():
         assert_refused(Result(2, "", "usage: ...\nerror: x\n"))
     with pytest.raises(AssertionError):
         assert_refused(Result(2, "", "Traceback (most recent call last):\n"))
+
+
+def test_output_dir_removes_a_folder_it_made_when_the_work_fails_and_keeps_an_existing_one(tmp_path):
+    made = tmp_path / "new"
+    with pytest.raises(RuntimeError):
+        with cli_args.output_dir(made, "--out"):
+            (made / "half.json").write_text("{")
+            raise RuntimeError("the work failed")
+    assert not made.exists()
+    kept = tmp_path / "old"
+    kept.mkdir()
+    (kept / "earlier.md").write_text("x")
+    with pytest.raises(KeyboardInterrupt):
+        with cli_args.output_dir(kept, "--out"):
+            raise KeyboardInterrupt
+    assert (kept / "earlier.md").read_text() == "x"
+    with cli_args.output_dir(made, "--out") as path:
+        (made / "done.json").write_text("{}")
+    assert path == str(made) and (made / "done.json").exists()
+    with pytest.raises(cli_args.CliError, match="is not a folder|exists and is not"):
+        with cli_args.output_dir(made / "done.json", "--out"):
+            pass

@@ -80,6 +80,10 @@ END_TO_END = [
     ("play", "{bag} --remap '/pelvis/imu/data_raw:=/a b'", "invalid topic name"),
     ("play", "{bag} --ros-args -p use_sim_time:=", "ROS arguments"),
     ("play", "{tmp}/missing", "no such bag"),
+    ("play", "{bag} --remap /pelvis/imu/data_raw:=/thigh_r/imu/data_raw", "two streams"),
+    ("play", "{bag} --remap /pelvis/imu/data_raw:=/x /thigh_r/imu/data_raw:=/x", "two streams"),
+    ("compare", "{binary} {binary} --out {tmp}/o", "binary"),
+    ("study", "{tmp} --manifest {binary} --out {tmp}/o", "binary"),
     ("reprocess", "{bag} {tmp}/o --segments pelvis", "form no joint"),
     ("reprocess", "{bag} {tmp}/o --segments pelvis pelvis", "twice"),
     ("reprocess", "{bag} {tmp}/o --params-file {binary}", "binary"),
@@ -135,7 +139,7 @@ def test_reprocess_params_file_checked_by_the_nodes_declarations(tmp_path, raw_b
     params.write_text(text)
     with pytest.raises(SystemExit) as info:
         reprocess.main([str(raw_bag), str(tmp_path / "out"), "--params-file", str(params)])
-    err = [ln for ln in capfd.readouterr().err.splitlines() if ln.strip() and not ln.startswith("[INFO]")]
+    err = [ln for ln in capfd.readouterr().err.splitlines() if ln.strip()]   # the nodes' start-up lines too
     assert info.value.code == 2 and len(err) == 1, err
     assert str(params) in err[0] and node in err[0] and parameter in err[0], err[0]
     assert not (tmp_path / "out").exists()
@@ -196,6 +200,20 @@ def test_sigint_ends_reprocess_within_a_second(tmp_path, long_raw_bag):
                     ready=lambda text: "%" in text, timeout=120)
     assert_no_traceback(res)
     assert res.returncode == 130 and res.seconds < 1.5, (res.returncode, res.seconds, res.stderr[-1500:])
+
+
+@pytest.mark.parametrize("after_s", [4.0, 7.0])
+def test_sigint_late_in_reprocess_ends_it_within_a_second_and_leaves_nothing(tmp_path, long_raw_bag, after_s):
+    # Late in a run the process holds every stage's arrays; ending it must not wait for
+    # the interpreter to free them.
+    res = interrupt(command("validation", "reprocess", long_raw_bag, tmp_path / "out"), after_s=after_s,
+                    timeout=120)
+    assert_no_traceback(res)
+    if res.returncode == 0:       # finished before the signal on a fast host: a whole output
+        assert (tmp_path / "out" / "metadata.yaml").is_file()
+        return
+    assert res.returncode == 130 and res.seconds < 1.0, (res.returncode, res.seconds, res.stderr[-1500:])
+    assert not (tmp_path / "out").exists()
 
 
 def test_sigint_ends_the_demo_and_its_stage_processes_quietly(tmp_path):

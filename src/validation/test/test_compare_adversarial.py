@@ -127,6 +127,18 @@ def test_a_deg_header_is_read_as_degrees(pair, tmp_path):
         assert "[deg]" in e["reference_column"]
 
 
+def test_radians_under_a_deg_header_make_the_result_partial(pair, tmp_path):
+    d, walk, right = pair
+    write_angle_csv(tmp_path / "lying.csv", walk.t, right)            # radians ...
+    lines = (tmp_path / "lying.csv").read_text().splitlines()
+    lines[0] = ",".join([lines[0].split(",")[0]] + [f"{c} (deg)" for c in lines[0].split(",")[1:]])
+    (tmp_path / "lying.csv").write_text("\n".join(lines) + "\n")       # ... labelled degrees
+    s = run_compare(d / "est.csv", tmp_path / "lying.csv", tmp_path / "o", lag_s=0.0, figures=False)
+    assert s["partial"]
+    assert any("knee_flexion_r" in r and "unit mistake" in r for r in s["partial_reasons"]), s["partial_reasons"]
+    assert "PARTIAL" in (tmp_path / "o" / "summary.md").read_text()
+
+
 def test_a_missing_joint_column_makes_the_result_partial_with_the_reason(pair, tmp_path):
     d, walk, right = pair
     write_angle_csv(tmp_path / "no_knee.csv", walk.t, {j: x for j, x in right.items() if j != "knee_flexion_r"})
@@ -222,7 +234,7 @@ def test_out_full_disk_is_one_line_and_leaves_no_half_written_report(pair, tmp_p
     d, _, _ = pair
     proc = _compare(d / "est.csv", d / "truth.csv", "--out", tmp_path / "o", "--no-figures", preexec_fn=_small_disk)
     _assert_refused(proc, "cannot write the report")
-    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == []
+    assert not (tmp_path / "o").exists()          # the folder compare made is gone with the report
 
 
 # --- align-starts --------------------------------------------------------------------------------
