@@ -332,6 +332,10 @@ def _write(out, logs, rates, offsets, start) -> dict:
     """Write the bag; on any failure (full disk, Ctrl-C) nothing is left at ``out``."""
     try:
         return write_bag(out, logs, rates, offsets, start)
+    except OSError as exc:     # a full disk, a quota: named, not a bare errno
+        shutil.rmtree(out, ignore_errors=True)
+        raise cli_args.CliError(f"--out {out}: cannot write the bag ({exc.strerror or exc}); "
+                                f"nothing is left there") from None
     except BaseException:
         shutil.rmtree(out, ignore_errors=True)
         raise

@@ -152,6 +152,26 @@ def test_failed_write_leaves_nothing(tmp_path, capfd, monkeypatch, data_txt):
     _assert_refusal(code, err, out, "No space left")
 
 
+def _small_disk():
+    """The child sees a 'disk' that holds 3 kB a file (EFBIG instead of SIGXFSZ)."""
+    import resource
+    import signal
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (3000, 3000))
+
+
+def test_a_full_disk_is_one_line_naming_the_output_and_leaves_nothing(tmp_path, data_txt):
+    import subprocess
+
+    from marcha_common.cli_testing import Result, environment
+    out = tmp_path / "bag"
+    proc = subprocess.run(command("imu_driver", "import_sdlog", "--out", out, "--board", f"pelvis={data_txt}",
+                                  "--start-time", "0"), capture_output=True, text=True, timeout=120,
+                          stdin=subprocess.DEVNULL, env=environment(), preexec_fn=_small_disk)
+    assert_refused(Result(proc.returncode, proc.stdout, proc.stderr), f"--out {out}", "File too large")
+    assert not out.exists()
+
+
 # --- nodes, as real processes ----------------------------------------------------------------
 
 NODE_CASES = [
