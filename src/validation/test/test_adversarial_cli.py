@@ -441,3 +441,16 @@ def test_play_remap_as_documented_reaches_the_new_topic(raw_bag, form):
         rclpy.shutdown(context=ctx)
     assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
     assert got["new"] > 100 and got["old"] == 0, got
+
+
+def test_a_demo_without_angles_names_the_first_problem_of_its_stage_logs(tmp_path):
+    from validation.demo import _first_problem
+    assert _first_problem(tmp_path) == "see the logs above"        # composed: the logs were on the terminal
+    (tmp_path / "rig.log").write_text("[INFO] [1.0] [pelvis.can_bridge]: started\n"
+                                      "[WARN] [2.0] [pelvis.can_bridge]: bus silent\n")
+    (tmp_path / "record.log").write_text("[ERROR] [3.0] [recorder]: /pelvis/imu/data_raw: header.stamp 5 ns is "
+                                         "not after the previous 9 ns: two streams mixed\n")
+    line = _first_problem(tmp_path)
+    assert line.startswith(f"first problem in {tmp_path}/record.log: ") and "two streams mixed" in line, line
+    (tmp_path / "record.log").unlink()
+    assert _first_problem(tmp_path).endswith("rig.log: bus silent")

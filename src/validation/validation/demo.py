@@ -341,9 +341,30 @@ def _demo(args) -> int:
     if failed:
         print(f"warning: process exit codes {failed}; logs in {out}/", file=sys.stderr)
     if mon is None or mon.valid_angles == 0:
-        print("error: no valid joint angles arrived on joint_angles; see the logs above", file=sys.stderr)
+        calibrated = f"{len(mon.calibrated)}/{len(segs)}" if mon is not None else "0"
+        print(f"error: no valid joint angles arrived on joint_angles (segments calibrated: {calibrated}); "
+              f"{_first_problem(out)}", file=sys.stderr)
         return 1
     return _compare_with_truth(bag, truth, out)
+
+
+def _first_problem(out) -> str:
+    """Where to look when the graph gave nothing: the first error (else warning) line of
+    the stages' logs in ``out``, or the logs above when the graph ran in this process."""
+    found = {}
+    for name in sorted(os.listdir(out)) if os.path.isdir(out) else []:
+        if not name.endswith(".log"):
+            continue
+        try:
+            with open(os.path.join(out, name), errors="replace") as f:
+                for line in f:
+                    for level in ("[ERROR]", "[WARN]"):
+                        if line.startswith(level) and level not in found:
+                            found[level] = f"{name}: {' '.join(line.split()[3:])[:200]}"
+        except OSError:
+            continue
+    first = found.get("[ERROR]") or found.get("[WARN]")
+    return f"first problem in {out}/{first}" if first else "see the logs above"
 
 
 if __name__ == "__main__":
