@@ -545,6 +545,11 @@ class CalibrationNode(Node):
             if terminate:
                 for proc in processes:
                     proc.terminate()
+                # The pool's manager thread closes its wake-up pipe as it ends; the interpreter's
+                # exit hook writes to that pipe, so a thread still ending then is an EBADF traceback.
+                manager = getattr(self._worker, "_executor_manager_thread", None)
+                if manager is not None:
+                    manager.join(timeout=0.5)
             self._worker, self._scan_job = None, None
             self._scan_poll.cancel()
 

@@ -202,16 +202,13 @@ def test_sigint_ends_reprocess_within_a_second(tmp_path, long_raw_bag):
     assert res.returncode == 130 and res.seconds < 1.5, (res.returncode, res.seconds, res.stderr[-1500:])
 
 
-@pytest.mark.parametrize("after_s", [4.0, 7.0])
-def test_sigint_late_in_reprocess_ends_it_within_a_second_and_leaves_nothing(tmp_path, long_raw_bag, after_s):
+@pytest.mark.parametrize("stage", ["orientation", "joint angles"])
+def test_sigint_late_in_reprocess_ends_it_within_a_second_and_leaves_nothing(tmp_path, long_raw_bag, stage):
     # Late in a run the process holds every stage's arrays; ending it must not wait for
     # the interpreter to free them.
-    res = interrupt(command("validation", "reprocess", long_raw_bag, tmp_path / "out"), after_s=after_s,
-                    timeout=120)
+    res = interrupt(command("validation", "reprocess", long_raw_bag, tmp_path / "out", "--progress", "always"),
+                    ready=lambda text: stage in text, timeout=120)
     assert_no_traceback(res)
-    if res.returncode == 0:       # finished before the signal on a fast host: a whole output
-        assert (tmp_path / "out" / "metadata.yaml").is_file()
-        return
     assert res.returncode == 130 and res.seconds < 1.0, (res.returncode, res.seconds, res.stderr[-1500:])
     assert not (tmp_path / "out").exists()
 
