@@ -80,6 +80,10 @@ END_TO_END = [
     ("play", "{bag} --remap '/pelvis/imu/data_raw:=/a b'", "invalid topic name"),
     ("play", "{bag} --ros-args -p use_sim_time:=", "ROS arguments"),
     ("play", "{tmp}/missing", "no such bag"),
+    ("play", "{bag} --remap /pelvis/imu/data_raw:=/thigh_r/imu/data_raw", "two streams"),
+    ("play", "{bag} --remap /pelvis/imu/data_raw:=/x /thigh_r/imu/data_raw:=/x", "two streams"),
+    ("compare", "{binary} {binary} --out {tmp}/o", "binary"),
+    ("study", "{tmp} --manifest {binary} --out {tmp}/o", "binary"),
     ("reprocess", "{bag} {tmp}/o --segments pelvis", "form no joint"),
     ("reprocess", "{bag} {tmp}/o --segments pelvis pelvis", "twice"),
     ("reprocess", "{bag} {tmp}/o --params-file {binary}", "binary"),
@@ -135,7 +139,7 @@ def test_reprocess_params_file_checked_by_the_nodes_declarations(tmp_path, raw_b
     params.write_text(text)
     with pytest.raises(SystemExit) as info:
         reprocess.main([str(raw_bag), str(tmp_path / "out"), "--params-file", str(params)])
-    err = [ln for ln in capfd.readouterr().err.splitlines() if ln.strip() and not ln.startswith("[INFO]")]
+    err = [ln for ln in capfd.readouterr().err.splitlines() if ln.strip()]   # the nodes' start-up lines too
     assert info.value.code == 2 and len(err) == 1, err
     assert str(params) in err[0] and node in err[0] and parameter in err[0], err[0]
     assert not (tmp_path / "out").exists()
@@ -196,6 +200,17 @@ def test_sigint_ends_reprocess_within_a_second(tmp_path, long_raw_bag):
                     ready=lambda text: "%" in text, timeout=120)
     assert_no_traceback(res)
     assert res.returncode == 130 and res.seconds < 1.5, (res.returncode, res.seconds, res.stderr[-1500:])
+
+
+@pytest.mark.parametrize("stage", ["orientation", "joint angles"])
+def test_sigint_late_in_reprocess_ends_it_within_a_second_and_leaves_nothing(tmp_path, long_raw_bag, stage):
+    # Late in a run the process holds every stage's arrays; ending it must not wait for
+    # the interpreter to free them.
+    res = interrupt(command("validation", "reprocess", long_raw_bag, tmp_path / "out", "--progress", "always"),
+                    ready=lambda text: stage in text, timeout=120)
+    assert_no_traceback(res)
+    assert res.returncode == 130 and res.seconds < 1.0, (res.returncode, res.seconds, res.stderr[-1500:])
+    assert not (tmp_path / "out").exists()
 
 
 def test_sigint_ends_the_demo_and_its_stage_processes_quietly(tmp_path):
@@ -423,3 +438,16 @@ def test_play_remap_as_documented_reaches_the_new_topic(raw_bag, form):
         rclpy.shutdown(context=ctx)
     assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
     assert got["new"] > 100 and got["old"] == 0, got
+
+
+def test_a_demo_without_angles_names_the_first_problem_of_its_stage_logs(tmp_path):
+    from validation.demo import _first_problem
+    assert _first_problem(tmp_path) == "see the logs above"        # composed: the logs were on the terminal
+    (tmp_path / "rig.log").write_text("[INFO] [1.0] [pelvis.can_bridge]: started\n"
+                                      "[WARN] [2.0] [pelvis.can_bridge]: bus silent\n")
+    (tmp_path / "record.log").write_text("[ERROR] [3.0] [recorder]: /pelvis/imu/data_raw: header.stamp 5 ns is "
+                                         "not after the previous 9 ns: two streams mixed\n")
+    line = _first_problem(tmp_path)
+    assert line.startswith(f"first problem in {tmp_path}/record.log: ") and "two streams mixed" in line, line
+    (tmp_path / "record.log").unlink()
+    assert _first_problem(tmp_path).endswith("rig.log: bus silent")
