@@ -1,8 +1,9 @@
 """Joint angles from calibrated segment orientations, with heading-drift correction.
 
 Plain numpy/scipy (no rclpy, no ``*_msgs``); the node and the offline tools call the same
-:class:`JointAngleEstimator`, whose per-instant heading correction is the one compiled step
-of :mod:`joint_angles.heading`, so live and reprocessed angles agree sample for sample.
+:class:`JointAngleEstimator`, whose every instant (heading correction, joint decomposition,
+rates, uncertainty) is the one compiled step of :mod:`joint_angles.instant`, so live and
+reprocessed angles agree sample for sample.
 
 Inputs are orientations of the *anatomical segment frames* in ``world`` (``q_world_segment``,
 the ``<seg>/imu/data`` orientation). The joint angle *definition* is
@@ -28,11 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from marcha_common.contract import (SIDES, check_segment, joint_angle_rates_at, joint_names,
-                                    joint_rotation_to_angles, joint_segments)
-from marcha_common.rotations import Rotation, rotation_from_wxyz, rotation_to_wxyz
+from marcha_common.contract import SIDES, check_segment, joint_names, joint_rotation_to_angles, joint_segments
+from marcha_common.rotations import Rotation, rotation_to_wxyz
 
 from joint_angles import heading as _heading
+from joint_angles import instant as _instant
 
 __all__ = ["HeadingCorrectionParameters", "JointSample", "BatchResult", "JointAngleEstimator",
            "joint_layout"]
@@ -228,11 +229,11 @@ class JointAngleEstimator:
         for kind, side in [(e[1], e[2]) for e in self.layout]:
             if (kind, side) not in [(j[0], j[1]) for j in self._joints]:
                 self._joints.append((kind, side) + joint_segments(kind, side))
-        self._signs = self._contract_signs()
         self._build_chain()
 
     def _build_chain(self) -> None:
-        """The index arrays and the state of :mod:`joint_angles.heading` (see there)."""
+        """The index arrays, state and scratch of :mod:`joint_angles.heading` and
+        :mod:`joint_angles.instant` (see there)."""
         p = self.heading
         idx = {s: k for k, s in enumerate(self.segments)}
         # Heading filters per distal segment, processed proximal first (pelvis is the reference).
@@ -269,35 +270,44 @@ class JointAngleEstimator:
         self._clock = np.zeros(2)
         self._counters = np.zeros(len(_COUNTER_NAMES), np.int64)
         self._last_good = np.full(n_seg, math.nan)
-        # Per output column: segments, component, the column of its joint's flexion.
+        # Per published angle: its joint, component, segments, the column of its joint's flexion.
         joint_index = {(j[0], j[1]): k for k, j in enumerate(self._joints)}
         flex_col = {(e[1], e[2]): c for c, e in enumerate(self.layout) if e[3] == 0}
-        self._out_joint = np.array([joint_index[(e[1], e[2])] for e in self.layout], np.int64)
-        self._out_comp = np.array([e[3] for e in self.layout], np.int64)
-        self._out_prox = np.array([idx[e[4]] for e in self.layout], np.int64)
-        self._out_dist = np.array([idx[e[5]] for e in self.layout], np.int64)
-        self._out_flex = np.array([flex_col[(e[1], e[2])] for e in self.layout], np.int64)
-        self._out_hip2 = np.array([e[1] == "hip" and e[4] != "pelvis" for e in self.layout], np.bool_)
+        out = np.zeros((len(self.layout), _instant.OUT_SIZE), np.int64)
+        for c, (_name, kind, side, comp, prox, dist) in enumerate(self.layout):
+            out[c, _instant.OUT_JOINT] = joint_index[(kind, side)]
+            out[c, _instant.OUT_COMP] = comp
+            out[c, _instant.OUT_PROX] = idx[prox]
+            out[c, _instant.OUT_DIST] = idx[dist]
+            out[c, _instant.OUT_FLEX] = flex_col[(kind, side)]
+            out[c, _instant.OUT_HIP2] = kind == "hip" and prox != "pelvis"
+        self._out = out
+        self._joint_signs = self._contract_signs()
+        # The live path's inputs and scratch, filled at every instant.
+        n_joint = len(self._joints)
+        self._raw_q = np.empty((n_seg, 4))
+        self._incl = np.empty(n_seg)
+        self._omega = np.empty((n_seg, 3))
+        self._scratch = (np.empty((n_seg, 4)), np.empty(n_seg, np.bool_), np.empty((n_seg, 4)),
+                         np.empty((n_joint, 4)), np.empty((n_joint, 3)), np.empty(n_seg))
 
-    def _contract_signs(self):
-        """Per joint, the contract's angles as signs times those of one reference joint.
+    def _contract_signs(self) -> np.ndarray:
+        """Per joint (K, 3), the contract's angles as signs times the y-x'-z'' Cardan angles.
 
-        Decomposing every joint with one contract call per instant (instead of one per
-        joint, ~40 us each) needs the joints to differ only in sign, which is checked
-        here against the contract itself on random rotations; if a future contract
-        differs otherwise, ``None`` makes :meth:`_angles` call it per joint.
+        :mod:`joint_angles.instant` decomposes every joint into those Cardan angles; the
+        signs that make them the contract's clinical angles are read off the contract
+        itself on random rotations, and a contract that differs otherwise is refused.
         """
-        ref = self._joints[0][:2]
         probe = Rotation.from_euler("YXZ", np.random.default_rng(0).uniform(-1.0, 1.0, (8, 3)))
-        base = joint_rotation_to_angles(*ref, probe)
-        signs = {}
-        for kind, side, _, _ in self._joints:
+        cardan = probe.as_euler("YXZ")
+        signs = np.empty((len(self._joints), 3))
+        for k, (kind, side, _, _) in enumerate(self._joints):
             angles = joint_rotation_to_angles(kind, side, probe)
-            s = np.sign(angles[0] * base[0])
-            if not np.allclose(angles, s * base, atol=1e-12):
-                return None
-            signs[(kind, side)] = s
-        return ref, signs
+            signs[k] = np.sign(angles[0] * cardan[0])
+            if not np.allclose(angles, signs[k] * cardan, atol=1e-12):
+                raise RuntimeError(f"the contract's {kind} angles ({side}) are not signed y-x'-z'' Cardan angles: "
+                                   f"joint_angles.instant decomposes no others")
+        return signs
 
     # --- state -------------------------------------------------------------------------
     @property
@@ -399,7 +409,8 @@ class JointAngleEstimator:
                     angular_velocity: dict | None = None) -> JointSample:
         """Compute the angles at one instant from w,x,y,z quaternions (as :meth:`update`).
 
-        The node's hot path: no scipy Rotation per segment; one call of the compiled step.
+        The node's hot path: the inputs go into preallocated arrays, then one call of the
+        compiled step :func:`joint_angles.instant.instant`.
 
         Parameters
         ----------
@@ -416,80 +427,43 @@ class JointAngleEstimator:
         -------
         JointSample
         """
-        n_seg = len(self.segments)
-        q = np.zeros((n_seg, 4))
-        good = np.zeros(n_seg, np.bool_)
-        incl = np.full((1, n_seg), math.nan)
-        omega = np.full((1, n_seg, 3), math.nan)
-        bad_reason = {}
+        raw_q, incl, omega = self._raw_q, self._incl, self._omega
+        raw_q.fill(math.nan)
+        incl.fill(math.nan)
+        omega.fill(math.nan)
+        missing = []
         for k, seg in enumerate(self.segments):
             value = quats_wxyz.get(seg)
             if value is None:
-                bad_reason[seg] = f"segment {seg} missing"
+                missing.append(seg)
                 continue
             try:
-                w, x, y, z = (float(v) for v in value)
+                raw_q[k] = value
             except (TypeError, ValueError):
-                w = x = y = z = math.nan
-            n = math.sqrt(w * w + x * x + y * y + z * z)
-            if not (math.isfinite(n) and n > 1e-6):
-                bad_reason[seg] = f"segment {seg} orientation not finite"
-                continue
-            q[k] = (w / n, x / n, y / n, z / n)
-            good[k] = True
+                continue   # stays NaN: not finite
             sig = inclination_sigma.get(seg) if inclination_sigma else None
             if sig is not None:
-                incl[0, k] = float(sig)
+                incl[k] = float(sig)
             rate = angular_velocity.get(seg) if angular_velocity else None
             if rate is not None:
-                omega[0, k] = rate
-        corrected = np.empty((n_seg, 4))
-        rel = np.empty((1, len(self._joints), 4))
-        w_rel = np.empty((1, len(self._joints), 3))
-        head_var = np.empty((1, n_seg))
-        _heading.instant_step(float(stamp_s), q, good, omega[0], *self._step_args(), corrected, rel[0], w_rel[0],
-                              head_var[0])
-        angles, sigma, valid, velocity = self._angles_and_sigma(rel, w_rel, head_var, incl)
-        reasons = [""] * len(self.layout)
-        for j, (_name, _kind, _side, _comp, prox, dist) in enumerate(self.layout):
-            if not valid[0, j]:
-                reasons[j] = "; ".join(bad_reason[s] for s in (prox, dist) if s in bad_reason)
-        return JointSample(float(stamp_s), self.names, angles[0], sigma[0], valid[0], tuple(reasons), velocity[0])
+                omega[k] = rate
+        n_out = len(self.layout)
+        angles, sigma, velocity, valid = np.empty(n_out), np.empty(n_out), np.empty(n_out), np.empty(n_out, np.bool_)
+        _instant.instant(float(stamp_s), raw_q, incl, omega, *self._step_args(), *self._angle_args(),
+                         angles, sigma, valid, velocity)
+        reasons = ("",) * n_out if valid.all() else self._reasons(valid, missing)
+        return JointSample(float(stamp_s), self.names, angles, sigma, valid, reasons, velocity)
 
-    def _angles_and_sigma(self, rel: np.ndarray, w_rel: np.ndarray, head_var: np.ndarray, incl_sigma: np.ndarray):
-        """Angles, 1-sigma, validity and rates ``(N, J)`` from the joints' relative rotations
-        ``rel`` (N, K, 4) (NaN rows: not computable) and relative angular velocities ``w_rel``
-        (N, K, 3) rad/s (proximal frame, NaN: unknown), heading variances ``head_var`` (N, S)
-        rad² and inclination sigmas ``incl_sigma`` (N, S) rad (NaN: ``orientation_sigma_rad``)."""
-        n = rel.shape[0]
-        ok = ~np.isnan(rel[:, :, 0])                      # (N, K)
-        triples = np.full(rel.shape[:2] + (3,), math.nan)
-        rates = np.full(rel.shape[:2] + (3,), math.nan)
-        # Rates from the relative angular velocity (the heading correction's own slow changes
-        # are left out: not a joint motion).
-        if self._signs is not None:
-            # One Rotation for all joints, decomposed by the contract (see _contract_signs).
-            ref, signs = self._signs
-            if ok.any():
-                triples[ok] = joint_rotation_to_angles(*ref, rotation_from_wxyz(rel[ok]))
-                rates[ok] = joint_angle_rates_at(*ref, triples[ok], w_rel[ok])
-            for k, (kind, side, _, _) in enumerate(self._joints):
-                triples[:, k] *= signs[(kind, side)]
-                rates[:, k] *= signs[(kind, side)]
-        else:
-            for k, (kind, side, _, _) in enumerate(self._joints):
-                sel = ok[:, k]
-                if sel.any():
-                    triples[sel, k] = joint_rotation_to_angles(kind, side, rotation_from_wxyz(rel[sel, k]))
-                    rates[sel, k] = joint_angle_rates_at(kind, side, triples[sel, k], w_rel[sel, k])
-        angles = triples[:, self._out_joint, self._out_comp]  # (N, J)
-        velocity = rates[:, self._out_joint, self._out_comp]
-        valid = ok[:, self._out_joint]
-        sigma = np.empty((n, len(self.layout)))
-        _heading.joint_sigma(angles, valid, incl_sigma, head_var, self._out_prox, self._out_dist, self._out_comp,
-                             self._out_flex, self._out_hip2, self.orientation_sigma_rad ** 2,
-                             bool(self.heading.enabled), sigma)
-        return angles, sigma, valid, velocity
+    def _angle_args(self):
+        return (self._joint_signs, self._out, self.orientation_sigma_rad ** 2) + self._scratch
+
+    def _reasons(self, valid: np.ndarray, missing: list) -> tuple:
+        """Why each invalid joint of the last instant is invalid (``''`` for valid ones)."""
+        good = self._scratch[1]
+        bad = {s: f"segment {s} missing" if s in missing else f"segment {s} orientation not finite"
+               for k, s in enumerate(self.segments) if not good[k]}
+        return tuple("" if valid[j] else "; ".join(bad[s] for s in (prox, dist) if s in bad)
+                     for j, (_name, _kind, _side, _comp, prox, dist) in enumerate(self.layout))
 
     # --- offline -----------------------------------------------------------------------
     def update_batch_wxyz(self, stamps, quats_arrays: dict, inclination_sigma_arrays: dict | None = None,
@@ -497,7 +471,7 @@ class JointAngleEstimator:
         """Run :meth:`update_wxyz` for N instants at once, continuing (and leaving) the same state.
 
         The same numbers as calling :meth:`update_wxyz` per instant: the compiled step of
-        :mod:`joint_angles.heading`, looped. The offline path.
+        :mod:`joint_angles.instant`, looped. The offline path.
 
         Parameters
         ----------
@@ -518,35 +492,27 @@ class JointAngleEstimator:
         stamps = np.asarray(stamps, dtype=float)
         n = len(stamps)
         n_seg = len(self.segments)
-        q = np.zeros((n, n_seg, 4))
-        good = np.zeros((n, n_seg), np.bool_)
+        raw_q = np.full((n, n_seg, 4), math.nan)
         incl = np.full((n, n_seg), math.nan)
+        omega = np.full((n, n_seg, 3), math.nan)
         idx = {s: k for k, s in enumerate(self.segments)}
         for seg, value in quats_arrays.items():
             arr = np.asarray(value, dtype=float)
             if arr.shape != (n, 4):
                 raise ValueError(f"orientations of {seg}: shape {arr.shape}, expected ({n}, 4)")
-            if seg not in idx:
-                continue
-            w, x, y, z = arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                norm = np.sqrt(w * w + x * x + y * y + z * z)
-                ok = np.isfinite(norm) & (norm > 1e-6)
-                q[ok, idx[seg]] = arr[ok] / norm[ok, None]
-            good[:, idx[seg]] = ok
+            if seg in idx:
+                raw_q[:, idx[seg]] = arr
         for seg, value in (inclination_sigma_arrays or {}).items():
             if seg in idx:
                 incl[:, idx[seg]] = np.asarray(value, dtype=float)
-        omega = np.full((n, n_seg, 3), math.nan)
         for seg, value in (angular_velocity_arrays or {}).items():
             if seg in idx:
                 omega[:, idx[seg]] = np.asarray(value, dtype=float)
-        w_rel = np.empty((n, len(self._joints), 3))
-        corrected = np.empty((n, n_seg, 4))
-        rel = np.empty((n, len(self._joints), 4))
-        head_var = np.empty((n, n_seg))
-        _heading.run_steps(stamps, q, good, omega, *self._step_args(), corrected, rel, w_rel, head_var)
-        angles, sigma, valid, velocity = self._angles_and_sigma(rel, w_rel, head_var, incl)
+        n_out = len(self.layout)
+        angles, sigma, velocity = np.empty((n, n_out)), np.empty((n, n_out)), np.empty((n, n_out))
+        valid = np.empty((n, n_out), np.bool_)
+        _instant.run_instants(stamps, raw_q, incl, omega, *self._step_args(), *self._angle_args(),
+                              angles, sigma, valid, velocity)
         return BatchResult(stamps, self.names, angles, sigma, valid, velocity)
 
     def compute_batch(self, stamps, orientations_arrays: dict, inclination_sigma_arrays: dict | None = None

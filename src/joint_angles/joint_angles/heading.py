@@ -1,11 +1,10 @@
-"""The heading correction of one instant, compiled: the step the live and offline paths share.
+"""The heading correction of one instant, compiled: the first half of the shared step.
 
 :func:`instant_step` takes one instant's normalised segment orientations and advances the
 per-segment heading filters (see :mod:`joint_angles.core` for the model); it writes the
 corrected orientations, the joints' relative rotations and each segment's heading variance.
-The node calls it once per published instant, :func:`run_steps` calls it over a recording,
-and :func:`joint_sigma` turns the variances into the published 1-sigma of every angle, so
-live and reprocessed angles are the same numbers.
+:func:`joint_angles.instant.instant` calls it once per instant (live and over a recording)
+and turns its output into the published angles, their rates and 1-sigma.
 
 Compiled with ``numba.njit(cache=True)`` (IEEE semantics, no fastmath) when numba is
 installed; without it the very same functions run as plain Python (slower, same numbers).
@@ -42,8 +41,7 @@ except ImportError:  # the same functions, interpreted
     numba = None
 
 __all__ = ["CFG_SIZE", "CFG_ENABLED", "CFG_MAX_GAP", "CFG_MIN_HORIZONTAL", "CFG_TURN_GAIN",
-           "CFG_STALE_AFTER", "CFG_STALE_RATE", "CFG_HIP_VAR", "COMPILED", "instant_step", "run_steps",
-           "joint_sigma"]
+           "CFG_STALE_AFTER", "CFG_STALE_RATE", "CFG_HIP_VAR", "COMPILED", "jit", "instant_step"]
 
 # cfg entries
 CFG_ENABLED = 0         # heading correction on (1.0) or off (0.0)
@@ -61,7 +59,8 @@ _TWO_PI = 2.0 * math.pi
 COMPILED = numba is not None
 
 
-def _jit(fn):
+def jit(fn):
+    """``fn`` compiled with ``numba.njit(cache=True, nogil=True)``, or ``fn`` itself without numba."""
     return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
 
 
@@ -73,20 +72,20 @@ else:
     _qmul, _qconj, _qrotate = quat_mul_values, quat_conj_values, quat_rotate_values
 
 
-@_jit
+@jit
 def _wrap(angle):
     """Angle (rad) wrapped to [-pi, pi)."""
     return (angle + _PI) % _TWO_PI - _PI
 
 
-@_jit
+@jit
 def _y_axis_horizontal(q):
     """World x and y components of the y axis of the unit w,x,y,z quaternion ``q`` (4,)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     return 2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z)
 
 
-@_jit
+@jit
 def _advance_clock(stamp_s, clock, counters, max_gap_s):
     """Time step (s) to propagate the filters by from the previous stamp to ``stamp_s``.
 
@@ -114,7 +113,7 @@ def _advance_clock(stamp_s, clock, counters, max_gap_s):
     return dt
 
 
-@_jit
+@jit
 def _segment_motion(stamp_s, q, good, seg_heading, last_good, cfg, turned, stale_var):
     """Per segment: how far it turned about the vertical since its previous heading
     (``turned``, rad, NaN: unknown) and the variance its heading gained while silent
@@ -140,7 +139,7 @@ def _segment_motion(stamp_s, q, good, seg_heading, last_good, cfg, turned, stale
                 seg_heading[s, 1] = h
 
 
-@_jit
+@jit
 def _predict(f, q_noise, dt, extra_var):
     """Propagate one filter state ``f`` (6,) by ``dt`` (s): constant drift rate, random-walk
     rate of density ``q_noise``, plus ``extra_var`` (rad²) on the offset."""
@@ -152,7 +151,7 @@ def _predict(f, q_noise, dt, extra_var):
     f[3] = p01
 
 
-@_jit
+@jit
 def _correct(f, innovation, dt, weight, r_rate):
     """Kalman update of ``f`` (6,) with a heading-difference ``innovation`` (rad), an
     observation of variance rate ``r_rate`` held for ``dt`` (s), weighted by ``weight``."""
@@ -170,7 +169,7 @@ def _correct(f, innovation, dt, weight, r_rate):
     f[5] += 1.0
 
 
-@_jit
+@jit
 def _observe(f, q_prox, q_dist, dt, r_rate, min_horizontal):
     """Correct ``f`` with the heading difference of the two segments' y axes, weighted by
     how horizontal both are (no correction when either is too steep)."""
@@ -183,7 +182,7 @@ def _observe(f, q_prox, q_dist, dt, r_rate, min_horizontal):
         _correct(f, _wrap(observed - f[0]), dt, hp * hd, r_rate)
 
 
-@_jit
+@jit
 def instant_step(stamp_s, q, good, omega, fstate, fparams, seg_heading, clock, counters, last_good,
                  link_prox, link_dist, link_parent, link_hip, seg_link, joint_prox, joint_dist, pelvis,
                  cfg, corrected, rel, w_rel, head_var):
@@ -266,89 +265,3 @@ def instant_step(stamp_s, q, good, omega, fstate, fparams, seg_heading, clock, c
                 var += cfg[CFG_HIP_VAR]
             c = link_parent[c]
         head_var[s] = var
-
-
-@_jit
-def run_steps(stamps, q, good, omega, fstate, fparams, seg_heading, clock, counters, last_good,
-              link_prox, link_dist, link_parent, link_hip, seg_link, joint_prox, joint_dist, pelvis,
-              cfg, corrected, rel, w_rel, head_var):
-    """Run :func:`instant_step` over N instants.
-
-    Parameters
-    ----------
-    stamps : ndarray of float64, shape (N,)
-        Sample times (s).
-    q : ndarray of float64, shape (N, S, 4)
-        Unit w,x,y,z ``q_world_segment`` per instant and segment.
-    good : ndarray of bool, shape (N, S)
-        Segments with a usable orientation per instant.
-    omega : ndarray of float64, shape (N, S, 3)
-        Angular velocity (rad/s) of each segment in its own frame (NaN: not known).
-    fstate, fparams, seg_heading, clock, counters, last_good
-        Filter state and parameters (module docstring), updated in place.
-    link_prox, link_dist, link_parent, link_hip, seg_link, joint_prox, joint_dist, pelvis
-        The chain and the joints (module docstring).
-    cfg : ndarray of float64, shape (CFG_SIZE,)
-        Settings (``CFG_*``).
-    corrected : ndarray of float64, shape (N, S, 4)
-        Out: heading-corrected orientations in ``world``.
-    rel : ndarray of float64, shape (N, K, 4)
-        Out: ``q_prox* ⊗ q_dist`` per joint.
-    w_rel : ndarray of float64, shape (N, K, 3)
-        Out: relative angular velocity per joint, proximal frame, rad/s.
-    head_var : ndarray of float64, shape (N, S)
-        Out: variance (rad²) of each segment's heading relative to the pelvis.
-    """
-    for i in range(stamps.shape[0]):
-        instant_step(stamps[i], q[i], good[i], omega[i], fstate, fparams, seg_heading, clock, counters, last_good,
-                     link_prox, link_dist, link_parent, link_hip, seg_link, joint_prox, joint_dist, pelvis,
-                     cfg, corrected[i], rel[i], w_rel[i], head_var[i])
-
-
-@_jit
-def joint_sigma(angles, valid, incl_sigma, head_var, out_prox, out_dist, out_comp, out_flex, out_hip2,
-                default_var, enabled, sigma):
-    """1-sigma uncertainty (rad) of each published angle, N instants at once.
-
-    Parameters
-    ----------
-    angles : ndarray of float64, shape (N, J)
-        The angles (rad) in output order.
-    valid : ndarray of bool, shape (N, J)
-        Angles computed (the others' sigma is NaN).
-    incl_sigma : ndarray of float64, shape (N, S)
-        1-sigma inclination error (rad) of each input; NaN or negative: ``default_var`` used.
-    head_var : ndarray of float64, shape (N, S)
-        Heading variance (rad²) of each segment relative to the pelvis.
-    out_prox, out_dist, out_comp, out_flex : ndarray of int64, shape (J,)
-        Per output: proximal and distal segment index, component (0 flexion, 1 adduction,
-        2 rotation) and the output column of the same joint's flexion.
-    out_hip2 : ndarray of bool, shape (J,)
-        A hip whose proximal segment is not the pelvis (both headings count).
-    default_var : float
-        Inclination variance (rad²) of an input without its own.
-    enabled : bool
-        Heading correction on (off: the heading is not known, sigma inf off the flexion).
-    sigma : ndarray of float64, shape (N, J)
-        Out.
-    """
-    for i in range(angles.shape[0]):
-        for j in range(angles.shape[1]):
-            if not valid[i, j]:
-                sigma[i, j] = math.nan
-                continue
-            s_incl2 = 0.0
-            for seg in (out_prox[j], out_dist[j]):
-                v = incl_sigma[i, seg]
-                s_incl2 += v * v if math.isfinite(v) and v >= 0.0 else default_var
-            if out_comp[j] == 0:
-                sigma[i, j] = math.sqrt(s_incl2)
-                continue
-            # Relative heading error of distal vs proximal (both referenced to the pelvis).
-            s_head = math.sqrt(head_var[i, out_dist[j]]) if enabled else math.inf
-            if out_hip2[j]:
-                s_head = math.hypot(s_head, math.sqrt(head_var[i, out_prox[j]]))
-            # A heading error enters rotation ~1:1 and adduction ~ sin(flexion):1.
-            gain = 1.0 if out_comp[j] == 2 else abs(math.sin(angles[i, out_flex[j]]))
-            x = gain * s_head
-            sigma[i, j] = math.sqrt(s_incl2 + x * x)
