@@ -11,10 +11,11 @@ Two rows per leg set (right leg: 4 segments, both legs: 7):
   their publishes (a real rclpy node, no subscriber).
 
 Inputs: a drifting gait (per-segment heading drift, random quaternion norms; for the
-estimator 2 % of the samples missing, for the node none) at 200 Hz with gyro rates from the orientations. Timed per instant with
-``perf_counter_ns`` after a warm-up (numba compiled / loaded, caches filled); median and
-p99 over ``--instants``, of the wall time and of the thread's CPU time (the latter
-leaves out the time the thread waited for a core on a loaded host). ``--profile`` adds a cProfile of the node row (both legs).
+estimator 2 % of the samples missing, for the node none) at 200 Hz with gyro rates from the
+orientations. Timed per instant with ``perf_counter_ns`` after a warm-up (numba compiled or
+loaded, caches filled); median and p99 over ``--instants``, of the wall time and of the
+thread's CPU time (the latter leaves out the time the thread waited for a core on a loaded
+host). ``--profile`` adds a cProfile of the node row (both legs).
 
 Usage: python benchmarks/joint_angles_step.py [--instants 3000] [--profile]
 Needs `. scripts/env.sh` (the node row also ROS_DOMAIN_ID; DDS stays on loopback).

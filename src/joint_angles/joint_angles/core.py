@@ -190,6 +190,8 @@ def joint_layout(segments) -> list:
 
 
 _COUNTER_NAMES = ("samples", "non_increasing_stamps", "gaps", "stamp_resets")
+_NAN3 = (math.nan,) * 3
+_NAN4 = (math.nan,) * 4
 
 
 class JointAngleEstimator:
@@ -428,31 +430,33 @@ class JointAngleEstimator:
         JointSample
         """
         raw_q, incl, omega = self._raw_q, self._incl, self._omega
-        raw_q.fill(math.nan)
-        incl.fill(math.nan)
-        omega.fill(math.nan)
-        missing = []
-        for k, seg in enumerate(self.segments):
-            value = quats_wxyz.get(seg)
-            if value is None:
-                missing.append(seg)
-                continue
-            try:
-                raw_q[k] = value
-            except (TypeError, ValueError):
-                continue   # stays NaN: not finite
-            sig = inclination_sigma.get(seg) if inclination_sigma else None
-            if sig is not None:
-                incl[k] = float(sig)
-            rate = angular_velocity.get(seg) if angular_velocity else None
-            if rate is not None:
-                omega[k] = rate
+        segments = self.segments
+        missing = [s for s in segments if quats_wxyz.get(s) is None]
+        try:
+            # One conversion for all segments (None: NaN, not available).
+            raw_q[:] = [_NAN4 if quats_wxyz.get(s) is None else quats_wxyz[s] for s in segments]
+        except (TypeError, ValueError):
+            self._take_quats_one_by_one(quats_wxyz)
+        sigmas = inclination_sigma or {}
+        incl[:] = [sigmas.get(s) for s in segments]
+        rates = angular_velocity or {}
+        omega[:] = [_NAN3 if rates.get(s) is None else rates[s] for s in segments]
         n_out = len(self.layout)
         angles, sigma, velocity, valid = np.empty(n_out), np.empty(n_out), np.empty(n_out), np.empty(n_out, np.bool_)
         _instant.instant(float(stamp_s), raw_q, incl, omega, *self._step_args(), *self._angle_args(),
                          angles, sigma, valid, velocity)
         reasons = ("",) * n_out if valid.all() else self._reasons(valid, missing)
         return JointSample(float(stamp_s), self.names, angles, sigma, valid, reasons, velocity)
+
+    def _take_quats_one_by_one(self, quats_wxyz: dict) -> None:
+        """Fill the inputs segment by segment: one that is no 4-vector of numbers stays NaN
+        (not finite)."""
+        for k, seg in enumerate(self.segments):
+            value = quats_wxyz.get(seg)
+            try:
+                self._raw_q[k] = _NAN4 if value is None else value
+            except (TypeError, ValueError):
+                self._raw_q[k] = _NAN4
 
     def _angle_args(self):
         return (self._joint_signs, self._out, self.orientation_sigma_rad ** 2) + self._scratch
