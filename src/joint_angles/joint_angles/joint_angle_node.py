@@ -399,8 +399,8 @@ class JointAngleNode(Node):
                 self._warn.warning(("non_finite", s), f"{s}: non-finite orientation in imu/data")
         angles, sigma, over = suppress_uncertain(sample.angles, sample.sigma, sample.valid, self._max_sigma)
         worse = self._update_statuses(inst.key_ns, sample, over, now)
-        velocity = sample.velocity.copy()
-        velocity[~(sample.valid & ~over)] = math.nan   # no rate for an angle not published
+        velocity = sample.velocity     # this instant's own array, NaN where not valid
+        velocity[over] = math.nan      # no rate for an angle not published
         # The input's header; serialized here and sent with the GIL released
         # (fastpath.SerializedPublisher): the same JointState on the wire. The angle's
         # 1-sigma goes on its own topic, same names and header.
