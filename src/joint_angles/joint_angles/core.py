@@ -431,12 +431,13 @@ class JointAngleEstimator:
         """
         raw_q, incl, omega = self._raw_q, self._incl, self._omega
         segments = self.segments
-        missing = [s for s in segments if quats_wxyz.get(s) is None]
+        given = [quats_wxyz.get(s) for s in segments]
+        missing = [s for s, value in zip(segments, given) if value is None]
         try:
             # One conversion for all segments (None: NaN, not available).
-            raw_q[:] = [_NAN4 if quats_wxyz.get(s) is None else quats_wxyz[s] for s in segments]
+            raw_q[:] = [_NAN4 if value is None else value for value in given]
         except (TypeError, ValueError):
-            self._take_quats_one_by_one(quats_wxyz)
+            self._take_quats_one_by_one(given)
         sigmas = inclination_sigma or {}
         incl[:] = [sigmas.get(s) for s in segments]
         rates = angular_velocity or {}
@@ -448,11 +449,10 @@ class JointAngleEstimator:
         reasons = ("",) * n_out if valid.all() else self._reasons(valid, missing)
         return JointSample(float(stamp_s), self.names, angles, sigma, valid, reasons, velocity)
 
-    def _take_quats_one_by_one(self, quats_wxyz: dict) -> None:
-        """Fill the inputs segment by segment: one that is no 4-vector of numbers stays NaN
-        (not finite)."""
-        for k, seg in enumerate(self.segments):
-            value = quats_wxyz.get(seg)
+    def _take_quats_one_by_one(self, given: list) -> None:
+        """Fill the quaternion inputs segment by segment (``given``: per segment its value or
+        None): one that is no 4-vector of numbers stays NaN (not finite)."""
+        for k, value in enumerate(given):
             try:
                 self._raw_q[k] = _NAN4 if value is None else value
             except (TypeError, ValueError):
