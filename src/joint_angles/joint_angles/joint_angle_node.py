@@ -81,7 +81,7 @@ class JointAngleNode(Node):
         except ValueError as exc:
             raise ParameterError(f"parameter 'segments': {exc}") from None
         # Before any subscription exists: the first instant must not wait for numba to load
-        # (or compile) the heading step.
+        # (or compile) the per-instant step (joint_angles.instant).
         JointAngleEstimator(segments).update_wxyz(0.0, {})
         refuse_read_only_changes(self, ["segments", "sync_tolerance_s", "orientation_sigma_deg",
                                         "heading_correction", "diagnostics_period_s"])
