@@ -81,7 +81,7 @@ class JointAngleNode(Node):
         except ValueError as exc:
             raise ParameterError(f"parameter 'segments': {exc}") from None
         # Before any subscription exists: the first instant must not wait for numba to load
-        # (or compile) the heading step.
+        # (or compile) the per-instant step (joint_angles.instant).
         JointAngleEstimator(segments).update_wxyz(0.0, {})
         refuse_read_only_changes(self, ["segments", "sync_tolerance_s", "orientation_sigma_deg",
                                         "heading_correction", "diagnostics_period_s"])
@@ -399,8 +399,8 @@ class JointAngleNode(Node):
                 self._warn.warning(("non_finite", s), f"{s}: non-finite orientation in imu/data")
         angles, sigma, over = suppress_uncertain(sample.angles, sample.sigma, sample.valid, self._max_sigma)
         worse = self._update_statuses(inst.key_ns, sample, over, now)
-        velocity = sample.velocity.copy()
-        velocity[~(sample.valid & ~over)] = math.nan   # no rate for an angle not published
+        velocity = sample.velocity     # this instant's own array, NaN where not valid
+        velocity[over] = math.nan      # no rate for an angle not published
         # The input's header; serialized here and sent with the GIL released
         # (fastpath.SerializedPublisher): the same JointState on the wire. The angle's
         # 1-sigma goes on its own topic, same names and header.
