@@ -56,4 +56,15 @@ colcon build --symlink-install --event-handlers console_cohesion- summary- statu
 echo "[setup] compiling the EKF kernel"
 ( set +u; . "$root/scripts/env.sh" >/dev/null && python -c "from ekf_fusion.filter import ensure_compiled; ensure_compiled()" ) \
   || { echo "[setup] compiling the EKF kernel failed"; exit 1; }
+echo "[setup] compiling the joint-angle step"
+( set +u; . "$root/scripts/env.sh" >/dev/null && python - <<'PY'
+import numpy as np
+from joint_angles.core import JointAngleEstimator
+est = JointAngleEstimator(["pelvis", "thigh_r", "shank_r", "foot_r"])
+q = {s: np.array([1.0, 0.0, 0.0, 0.0]) for s in est.segments}
+w = {s: np.zeros(3) for s in est.segments}
+est.update_wxyz(0.0, q, None, w)
+est.update_batch_wxyz(np.array([0.01, 0.02]), {s: np.tile(v, (2, 1)) for s, v in q.items()})
+PY
+) || { echo "[setup] compiling the joint-angle step failed"; exit 1; }
 echo "[setup] done: source scripts/env.sh to use the workspace"
