@@ -177,7 +177,7 @@ def run_subject(seed: int, segments: tuple, walk_s: float, study_dir: str, thesi
 
 
 def run_subject_live(seed: int, segments: tuple, walk_s: float, study_dir: str, live_dir: str,
-                     real_time_factor: float = 1.0, realism: str = "off") -> dict:
+                     realism: str = "off") -> dict:
     """One subject through the live graph (``validation demo``, three processes); the trial
     links its recorded bag and the rig's ground truth."""
     import subprocess
@@ -192,10 +192,10 @@ def run_subject_live(seed: int, segments: tuple, walk_s: float, study_dir: str, 
         shutil.rmtree(out)
     seg_arg = "all" if tuple(segments) == tuple(contract_segments()) else ",".join(segments)
     cmd = [sys.executable, "-m", "validation.demo", "--seed", str(seed), "--walk", str(walk_s), "--segments", seg_arg,
-           "--real-time-factor", str(real_time_factor), "--realism", realism, "--out", out]
+           "--realism", realism, "--out", out]
     with open(out + ".log", "w") as log:
         proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ),
-                              timeout=walk_s / real_time_factor + 300)
+                              timeout=walk_s + 300)
     bag, truth = os.path.join(out, "bag"), os.path.join(out, "ground_truth.csv")
     if not (os.path.isdir(bag) and os.path.isfile(truth)):
         raise RuntimeError(f"the live run left no bag/ground truth (exit {proc.returncode}); see {out}.log")
@@ -209,10 +209,10 @@ def run_subject_live(seed: int, segments: tuple, walk_s: float, study_dir: str, 
     with open(os.path.join(trial, "compare.yaml"), "w") as fh:
         fh.write("max_lag: 0.5\n")
     # Walk start in the truth's time base: protocol length (it depends on the subject only)
-    # after the first truth row (session time 0), scaled like the rig's clock.
+    # after the first truth row (session time 0); the live rig runs in real time.
     protocol = simulate_session(draw_subject(seed), rate_hz=100.0, segments=tuple(segments), walk_s=0.0, seed=seed)
     stamps, _ = read_ground_truth_csv(truth)
-    walk_start = stamps[0] + protocol.phase("walk").start_s / real_time_factor
+    walk_start = stamps[0] + protocol.phase("walk").start_s
     return {"seed": seed, "seconds": time.monotonic() - t0, "realtime_factor": 1.0, "notes": [],
             "trial": trial, "walk_start_stamp": float(walk_start), "exit": proc.returncode}
 
@@ -349,7 +349,6 @@ def main() -> int:
                          "(validation demo, real time, one subject at a time)")
     ap.add_argument("--walk", type=float, default=60.0, help="walking time per subject, s")
     ap.add_argument("--walk-min", type=float, default=0.0, help="walking time per subject, minutes (overrides --walk)")
-    ap.add_argument("--real-time-factor", type=float, default=1.0, help="live mode: simulated s per wall s")
     ap.add_argument("--segments", default="pelvis,thigh_r,shank_r,foot_r", help="comma list or 'all'")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--out", default=os.path.join(REPO, "benchmarks", "out", "accuracy"))
@@ -397,7 +396,7 @@ def main() -> int:
             live_dir = os.path.join(os.path.abspath(args.out), "live")
             os.makedirs(live_dir, exist_ok=True)
             futs = {pool.submit(run_subject_live, s, segments, args.walk, study_dir, live_dir,
-                                args.real_time_factor, args.realism): s for s in seeds}
+                                args.realism): s for s in seeds}
         else:
             futs = {pool.submit(run_subject, s, segments, args.walk, study_dir, thesis_dir, args.realism,
                                 args.protocol): s

@@ -25,7 +25,9 @@
     walk_s: 30.0
     # Write the true joint angles here (empty: no file). Read-only (restart to change).
     ground_truth_csv: ''
-    # Simulated seconds per wall-clock second. Range [0.05, 20]. Read-only (restart to change).
+    # Simulated seconds per wall-clock second; other than 1 the boards sample off their
+    #   announced rate, which a bridge reports (for exercising the bus only). Range [0.05, 20].
+    #   Read-only (restart to change).
     real_time_factor: 1.0
     # Accelerometer full scale, g. One of: 2, 4, 8, 16. Read-only (restart to change).
     accel_range_g: 8

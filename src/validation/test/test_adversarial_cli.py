@@ -21,9 +21,9 @@ PARSERS = {"play": play.build_parser, "reprocess": reprocess.build_parser, "grap
 OPTIONS = {
     "play": ["--rate", "--clock", "--start-offset", "--delay", "--remap", "--topics", "--loop"],
     "reprocess": ["--static", "--functional", "--static-end", "--jobs", "--segments", "--progress", "--csv"],
-    "graph": ["--rate", "--seed", "--walk", "--real-time-factor", "--stages", "--segments", "--board-ids",
+    "graph": ["--rate", "--seed", "--walk", "--stages", "--segments", "--board-ids",
               "--wait-subscribers", "--record"],
-    "demo": ["--seed", "--walk", "--rate", "--real-time-factor", "--segments", "--out"],
+    "demo": ["--seed", "--walk", "--rate", "--segments", "--out"],
     "export": ["--format", "--model", "--start", "--end"],
 }
 VALUES = st.one_of(st.sampled_from(["nan", "inf", "-inf", "0", "-1", "-5", "1e12", "1e30", ",", "", "pelvis",

@@ -118,7 +118,7 @@ def _spawn_stages(cfg, out, segs, ns):
         ("rig", ["--stages", "rig", "--sim", "--sensor-calibration-dir", cfg.sensor_calibration_dir,
                  "--seed", str(cfg.sim_seed), "--walk", str(cfg.sim_walk_s),
                  "--realism", cfg.sim_realism,
-                 "--real-time-factor", str(cfg.sim_real_time_factor), "--ground-truth", cfg.ground_truth_csv,
+                 "--ground-truth", cfg.ground_truth_csv,
                  "--wait-subscribers", "3"]),
     ]
     for name, extra in plan:
@@ -204,7 +204,7 @@ def _graph_config(ns, segs, out, bag, truth):
     """The composed or staged graph of the demo, writing under ``out``."""
     from validation.graph import DEFAULT_BOARD_IDS, GraphConfig
     return GraphConfig(segments=segs, board_ids=dict(DEFAULT_BOARD_IDS), rate_hz=ns.rate, sim=True,
-                       sim_seed=ns.seed, sim_walk_s=ns.walk, sim_real_time_factor=ns.real_time_factor,
+                       sim_seed=ns.seed, sim_walk_s=ns.walk,
                        sim_realism=ns.realism,
                        ground_truth_csv=truth, record=bag, session_file=os.path.join(out, "calibration.yaml"),
                        subject_id=f"sim{ns.seed:03d}", session_id=os.path.basename(out),

@@ -39,7 +39,6 @@ class GraphConfig:
     sim: bool = False
     sim_seed: int = 1
     sim_walk_s: float = 30.0
-    sim_real_time_factor: float = 1.0
     sim_realism: str = "off"   # pyboard_sim's 'realism' (GaitRealism.parse spelling)
     ground_truth_csv: str = ""
     record: str = ""
@@ -162,7 +161,7 @@ def build_graph(cfg: GraphConfig, context=None) -> dict:
             P("interface", cfg.interface), P("channel", cfg.channel), P("segments", segs),
             P("board_ids", ids), P("rate_hz", float(cfg.rate_hz)), P("subject_seed", int(cfg.sim_seed)),
             P("walk_s", float(cfg.sim_walk_s)), P("ground_truth_csv", cfg.ground_truth_csv),
-            P("real_time_factor", float(cfg.sim_real_time_factor)), P("realism", cfg.sim_realism)], **common)
+            P("realism", cfg.sim_realism)], **common)
     return nodes
 
 
@@ -183,7 +182,6 @@ def shutdown_graph(nodes: dict) -> None:
 # Ranges of the simulated rig's arguments: those of the pyboard_sim node's parameters.
 MIN_RATE_HZ, MAX_RATE_HZ = 10.0, 1000.0
 MAX_WALK_S = 3600.0
-MIN_REAL_TIME_FACTOR, MAX_REAL_TIME_FACTOR = 0.05, 20.0
 
 
 def segment_list(text):
@@ -237,9 +235,6 @@ def add_simulation_arguments(parser: argparse.ArgumentParser, walk_s: float) -> 
                         help=f"simulated subject seed, [0, {cli_args.SEED_MAX}] (default 1)")
     parser.add_argument("--walk", type=cli_args.duration_s(MAX_WALK_S, allow_zero=True), default=walk_s,
                         help=f"walking time after the protocol, s, [0, {MAX_WALK_S:g}] (default {walk_s:g})")
-    parser.add_argument("--real-time-factor", type=cli_args.finite_float(MIN_REAL_TIME_FACTOR, MAX_REAL_TIME_FACTOR),
-                        default=1.0, help=f"simulated seconds per wall-clock second, [{MIN_REAL_TIME_FACTOR:g}, "
-                                          f"{MAX_REAL_TIME_FACTOR:g}] (default 1: real time)")
     parser.add_argument("--realism", type=_realism_spec, default="off",
                         help="gait realism of the simulated subject: off (default), typical, or a comma list of "
                              "soft_tissue, impacts, fast_swing, knee_coupling, curved_walking")
@@ -330,8 +325,7 @@ def _graph(args) -> int:
     ns = build_parser().parse_args(argv)
     cfg = config_from_args(ns)
     cfg.sim, cfg.sim_seed, cfg.sim_walk_s, cfg.sim_realism = ns.sim, ns.seed, ns.walk, ns.realism
-    cfg.sim_real_time_factor, cfg.ground_truth_csv, cfg.wait_subscribers = (
-        ns.real_time_factor, ns.ground_truth, ns.wait_subscribers)
+    cfg.ground_truth_csv, cfg.wait_subscribers = ns.ground_truth, ns.wait_subscribers
     default_environment()
     _choose_domain(ns, cfg)
     if len(cfg.stages) > 1:
