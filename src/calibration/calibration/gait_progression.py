@@ -34,12 +34,8 @@ def progression_heading(t, gyro, accel, bias, q_g_sensor, walking: WalkingData, 
 
     Parameters
     ----------
-    t : ndarray, shape (N,)
-        Sample times, s.
-    gyro : ndarray, shape (N, 3)
-        Angular velocity in the sensor frame, rad/s.
-    accel : ndarray, shape (N, 3)
-        Specific force in the sensor frame, m/s².
+    t, gyro, accel
+        See :func:`calibration.phase_detection.stillness`.
     bias : ndarray, shape (3,)
         Gyro bias in the sensor frame, rad/s.
     q_g_sensor : Rotation
@@ -185,9 +181,8 @@ def foot_stances(t, gyro, accel, bias, usable, th: GaitThresholds = GaitThreshol
     ----------
     t, gyro, accel, bias
         See :func:`progression_heading`.
-    usable : ndarray of bool, shape (N,)
-        Walking and not turning.
-    th : GaitThresholds, optional
+    usable, th
+        See :func:`calibration.gait_walking.find_strides`.
 
     Returns
     -------

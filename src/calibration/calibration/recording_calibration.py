@@ -159,9 +159,8 @@ def standing_start(t, gyro, accel, segments, th: CalibrationThresholds = Calibra
 
     Parameters
     ----------
-    t, gyro, accel, segments
-        The recording, as in :func:`calibration.anatomical.calibrate`.
-    th : CalibrationThresholds, optional
+    t, gyro, accel, segments, th
+        The recording and its thresholds, as in :func:`calibration.phase_detection.scan_protocol`.
 
     Returns
     -------

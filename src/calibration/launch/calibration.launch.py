@@ -9,7 +9,7 @@ from marcha_common import launch_args
 ARGUMENTS = {
     "segments": launch_args.SEGMENTS_ARGUMENT,
     "session_file": ("", "YAML the passing calibration is written to and reloaded from (empty: none)"),
-    "params_file": ("", "calibration_node parameters file (empty: calibration's config/calibration_node.yaml)"),
+    "params_file": launch_args.params_file_argument("calibration", "calibration_node.yaml"),
 }
 
 

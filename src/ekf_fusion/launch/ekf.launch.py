@@ -9,7 +9,7 @@ from marcha_common import launch_args
 ARGUMENTS = {
     "segments": launch_args.SEGMENTS_ARGUMENT,
     "rate_hz": ("100.0", "sample rate the IMUs are configured for, Hz"),
-    "params_file": ("", "ekf_node parameters file (empty: ekf_fusion's config/ekf_node.yaml)"),
+    "params_file": launch_args.params_file_argument("ekf_fusion", "ekf_node.yaml"),
 }
 
 

@@ -10,11 +10,10 @@ from marcha_common import launch_args
 ARGUMENTS = {
     "segments": launch_args.SEGMENTS_ARGUMENT,
     "board_ids": launch_args.BOARD_IDS_ARGUMENT,
-    "interface": ("socketcan", "python-can interface"),
-    "channel": ("can0", "python-can channel"),
+    **launch_args.can_arguments("can0"),
     "rate_hz": ("100.0", "sample rate the boards stream at, Hz"),
     "sensor_calibration_dir": ("", "directory of board_<id>.yaml sensor calibrations (empty: nominal scale)"),
-    "params_file": ("", "can_bridge parameters file (empty: imu_driver's config/can_bridge.yaml)"),
+    "params_file": launch_args.params_file_argument("imu_driver", "can_bridge.yaml"),
 }
 
 

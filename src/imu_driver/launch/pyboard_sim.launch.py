@@ -17,13 +17,12 @@ from marcha_common import launch_args
 ARGUMENTS = {
     "segments": launch_args.SEGMENTS_ARGUMENT,
     "board_ids": launch_args.BOARD_IDS_ARGUMENT,
-    "interface": ("socketcan", "python-can interface"),
-    "channel": ("vcan0", "python-can channel"),
+    **launch_args.can_arguments("vcan0"),
     "rate_hz": ("100.0", "sampling rate, Hz"),
     "walk_s": ("30.0", "walking time after the calibration protocol, s"),
     "subject_seed": ("1", "seed of the simulated subject"),
     "realism": ("off", "gait realism: off, typical, or a comma list (see pyboard_sim)"),
-    "params_file": ("", "pyboard_sim parameters file (empty: imu_driver's config/pyboard_sim.yaml)"),
+    "params_file": launch_args.params_file_argument("imu_driver", "pyboard_sim.yaml"),
 }
 
 

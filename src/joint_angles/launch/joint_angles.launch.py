@@ -9,7 +9,7 @@ from marcha_common import launch_args
 ARGUMENTS = {
     "segments": launch_args.SEGMENTS_ARGUMENT,
     "rate_hz": ("100.0", "sample rate of the rig, Hz (sets the stamp tolerance of one instant)"),
-    "params_file": ("", "joint_angle_node parameters file (empty: joint_angles' config/joint_angle_node.yaml)"),
+    "params_file": launch_args.params_file_argument("joint_angles", "joint_angle_node.yaml"),
 }
 
 

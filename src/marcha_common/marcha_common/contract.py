@@ -78,13 +78,8 @@ def check_side(side: str) -> None:
 
     Parameters
     ----------
-    side : str
-        Body side, ``'r'`` or ``'l'``.
-
-    Raises
-    ------
-    ValueError
-        If ``side`` is not one of :data:`SIDES`.
+    side : {'r', 'l'}
+        Body side (:data:`SIDES`).
     """
     if side not in SIDES:
         raise ValueError(f"side must be 'r' or 'l', got {side!r}")
@@ -95,8 +90,8 @@ def joint_names(side: str) -> tuple:
 
     Parameters
     ----------
-    side : str
-        Body side, ``'r'`` or ``'l'``.
+    side : {'r', 'l'}
+        Body side.
 
     Returns
     -------
@@ -173,12 +168,12 @@ def side_of(segment: str) -> str | None:
     Parameters
     ----------
     segment : str
-        Segment name.
+        As in :func:`imu_frame`.
 
     Returns
     -------
-    str or None
-        ``'r'``, ``'l'``, or None for a segment without side (pelvis).
+    {'r', 'l'} or None
+        The side, or None for a segment without side (pelvis).
     """
     return segment[-1] if segment.endswith(("_r", "_l")) else None
 

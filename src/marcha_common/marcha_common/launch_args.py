@@ -129,6 +129,19 @@ SEGMENTS_ARGUMENT = ("pelvis,thigh_r,shank_r,foot_r", "worn segments in rig orde
 BOARD_IDS_ARGUMENT = ("", "board id per segment, same order (empty: pelvis 1, thigh_r 2, ... foot_l 7)")
 
 
+def can_arguments(channel: str) -> dict:
+    """The ``interface`` (default ``socketcan``) and ``channel`` arguments of a launch file on one CAN bus."""
+    return {"interface": ("socketcan", "python-can interface"), "channel": (channel, "python-can channel")}
+
+
+def params_file_argument(package: str, default_name: str, node: str = "") -> tuple:
+    """The ``params_file`` argument of a node (by default named like its file) whose parameters
+    default to ``<package>/config/<default_name>`` (read with :func:`params_file`)."""
+    owner = f"{package}'" if package.endswith("s") else f"{package}'s"
+    node = node or os.path.splitext(default_name)[0]
+    return ("", f"{node} parameters file (empty: {owner} config/{default_name})")
+
+
 def launch_description(arguments: dict, actions):
     """A launch description declaring ``arguments`` (name → ``(default, description)``) and
     returning ``actions(arg)``, ``arg`` the arguments' string values by name, when launched."""
@@ -152,4 +165,4 @@ def text_parameter(value):
 
 __all__ = ["DEFAULT_BOARD_IDS", "LaunchArgumentError", "segments", "board_ids", "flag", "number", "integer",
            "non_empty", "params_file", "calibration_file", "SEGMENTS_ARGUMENT", "BOARD_IDS_ARGUMENT",
-           "launch_description", "text_parameter"]
+           "can_arguments", "params_file_argument", "launch_description", "text_parameter"]

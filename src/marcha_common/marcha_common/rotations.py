@@ -37,54 +37,39 @@ __all__ = [
 ]
 
 
-def wxyz_to_xyzw(q_wxyz: np.ndarray) -> np.ndarray:
-    """Reorder quaternion(s) from w,x,y,z to x,y,z,w.
+def _permuted(q, order: list) -> np.ndarray:
+    """Reorder the components (last axis) of quaternion(s).
 
     Parameters
     ----------
-    q_wxyz : array_like, shape (..., 4)
-        Quaternion(s) in w,x,y,z order.
+    q : array_like, shape (..., 4)
+        Quaternion(s).
+    order : list of 4 int
+        For each output component, the index of the input component it takes.
 
     Returns
     -------
     ndarray, shape (..., 4)
-        The same quaternion(s) in x,y,z,w order.
+        ``q[..., order]`` as floats (a new array).
     """
-    q = np.asarray(q_wxyz, dtype=float)
-    return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
+    return np.asarray(q, dtype=float)[..., order]
+
+
+def wxyz_to_xyzw(q_wxyz: np.ndarray) -> np.ndarray:
+    """Reorder quaternion(s) of shape ``(..., 4)`` from w,x,y,z to x,y,z,w (see :func:`_permuted`)."""
+    return _permuted(q_wxyz, [1, 2, 3, 0])
 
 
 def xyzw_to_wxyz(q_xyzw: np.ndarray) -> np.ndarray:
-    """Reorder quaternion(s) from x,y,z,w to w,x,y,z.
-
-    Parameters
-    ----------
-    q_xyzw : array_like, shape (..., 4)
-        Quaternion(s) in x,y,z,w order.
-
-    Returns
-    -------
-    ndarray, shape (..., 4)
-        The same quaternion(s) in w,x,y,z order.
-    """
-    q = np.asarray(q_xyzw, dtype=float)
-    return np.concatenate([q[..., 3:4], q[..., 0:3]], axis=-1)
+    """Reorder quaternion(s) of shape ``(..., 4)`` from x,y,z,w to w,x,y,z (see :func:`_permuted`)."""
+    return _permuted(q_xyzw, [3, 0, 1, 2])
 
 
 def xyzw_values_to_wxyz(q_xyzw) -> tuple:
-    """Reorder one quaternion from x,y,z,w (a ROS message's order) to w,x,y,z without building an array.
+    """Reorder one quaternion of 4 floats from x,y,z,w (a ROS message's order) to a w,x,y,z tuple.
 
-    For per-message paths, where building an array dominates the cost.
-
-    Parameters
-    ----------
-    q_xyzw : sequence of 4 float
-        Quaternion in x,y,z,w order.
-
-    Returns
-    -------
-    tuple of 4 float
-        The same quaternion in w,x,y,z order.
+    :func:`xyzw_to_wxyz` without building an array, for per-message paths where building an
+    array dominates the cost.
     """
     x, y, z, w = q_xyzw
     return (w, x, y, z)
@@ -216,32 +201,12 @@ def rotation_to_wxyz(rot: Rotation) -> np.ndarray:
 
 
 def rotation_from_xyzw(q_xyzw) -> Rotation:
-    """Build a Rotation from a ROS-ordered quaternion.
-
-    Parameters
-    ----------
-    q_xyzw : array_like, shape (4,) or (N, 4)
-        Quaternion(s) in x,y,z,w order.
-
-    Returns
-    -------
-    Rotation, single or N
-    """
+    """Build Rotation(s) from ROS-ordered (x,y,z,w) quaternion(s), shapes as :func:`rotation_from_wxyz`."""
     return Rotation.from_quat(np.asarray(q_xyzw, dtype=float))
 
 
 def rotation_to_xyzw(rot: Rotation) -> np.ndarray:
-    """Return the ROS-ordered quaternion(s) of a Rotation, ``w >= 0``.
-
-    Parameters
-    ----------
-    rot : Rotation, single or N
-
-    Returns
-    -------
-    ndarray, shape (4,) or (N, 4)
-        Quaternion(s) in x,y,z,w order.
-    """
+    """Return the ROS-ordered (x,y,z,w) quaternion(s) of a Rotation, ``w >= 0``, shapes as :func:`rotation_to_wxyz`."""
     return wxyz_to_xyzw(rotation_to_wxyz(rot))
 
 
@@ -277,7 +242,7 @@ def without_heading(rot: Rotation) -> Rotation:
     Parameters
     ----------
     rot : Rotation, single or N
-        Orientation of a frame in world (z up).
+        As in :func:`heading_of`.
 
     Returns
     -------

@@ -13,7 +13,7 @@ ARGUMENTS = {
     "segments": launch_args.SEGMENTS_ARGUMENT,
     "board_ids": launch_args.BOARD_IDS_ARGUMENT,
     "sensor_calibration_dir": ("", "directory of the boards' sensor calibrations to store in the bag"),
-    "params_file": ("", "recorder parameters file (empty: validation's config/record.yaml)"),
+    "params_file": launch_args.params_file_argument("validation", "record.yaml", node="recorder"),
 }
 
 

@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from marcha_common.contract import SIDES
-from validation.references import ColumnMap, ReferenceFormatError
+from validation.references import ColumnMap, ReferenceFormatError, require_increasing
 
 NAMESPACE = "http://www.xsens.com/mvn/mvnx"
 DATA_FRAME_TYPE = "normal"
@@ -184,11 +184,8 @@ def _assemble(path, labels, times, rows, rate) -> tuple:
     t = np.asarray(times, dtype=float)
     if t.size < 2:
         raise MvnxError(f"{path}: only {t.size} normal frame; at least two are needed")
-    bad = np.flatnonzero(np.diff(t) <= 0)
-    if bad.size:
-        i = int(bad[0])
-        raise MvnxError(f"{path}: normal frame {i + 2}: time {t[i + 1] * 1e3:g} ms does not increase "
-                        f"(previous {t[i] * 1e3:g} ms)")
+    require_increasing(t, lambda i: MvnxError(
+        f"{path}: normal frame {i + 2}: time {t[i + 1] * 1e3:g} ms does not increase (previous {t[i] * 1e3:g} ms)"))
     known = [j for j in labels if j in MVN_JOINTS]
     if not known:
         raise MvnxError(f"{path}: none of the lower-limb joints {', '.join(MVN_JOINTS)} in <joints> "

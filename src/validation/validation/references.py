@@ -69,7 +69,7 @@ _MAX_LINE_CHARS = csv.field_size_limit()    # 131072: some thousand columns of n
 
 __all__ = ["AngleSeries", "ReferenceFormatError", "ColumnMap", "FORMATS", "parse_map_spec", "load_map_file",
            "read_reference", "read_angle_csv", "detect_format", "nan_spans", "sanity_warnings",
-           "plug_in_gait_map", "write_angle_csv"]
+           "plug_in_gait_map", "write_angle_csv", "require_increasing"]
 
 
 # --- a parsed table of numbers ----------------------------------------------------------
@@ -93,17 +93,30 @@ def _float_cell(text: str, decimal_comma: bool, where: str) -> float:
         raise ReferenceFormatError(f"{where}: {text!r} is not a number") from None
 
 
+def require_increasing(t: np.ndarray, error) -> None:
+    """Raise ``error(i)`` at the first sample ``i`` whose successor's time does not increase.
+
+    Parameters
+    ----------
+    t : ndarray, shape (N,)
+        Sample times, any unit.
+    error : callable
+        ``error(i)`` returns the exception to raise for samples ``i`` and ``i + 1``, in the
+        caller's terms (row or frame numbers, unit).
+    """
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        raise error(int(bad[0]))
+
+
 def _check_time(t: np.ndarray, path, what: str = "time") -> None:
     if t.size < 2:
         raise ReferenceFormatError(f"{path}: fewer than two samples")
     if not np.all(np.isfinite(t)):
         i = int(np.flatnonzero(~np.isfinite(t))[0])
         raise ReferenceFormatError(f"{path}: {what} missing in data row {i + 1}")
-    bad = np.flatnonzero(np.diff(t) <= 0)
-    if bad.size:
-        i = int(bad[0])
-        raise ReferenceFormatError(f"{path}: {what} does not increase at data row {i + 2} "
-                                   f"({t[i]:.6g} then {t[i + 1]:.6g})")
+    require_increasing(t, lambda i: ReferenceFormatError(
+        f"{path}: {what} does not increase at data row {i + 2} ({t[i]:.6g} then {t[i + 1]:.6g})"))
 
 
 def _apply_maps(table: _Table, maps, path, fmt: str, *, required=()) -> AngleSeries:
