@@ -205,6 +205,29 @@ FILTER_PARAMETERS = {name: FilterParameter(name, description, lo, hi)
                      for name, (description, lo, hi) in _FILTER_PARAMETER_TABLE.items()}
 
 
+# Kernel field <- EkfParameters field, for pack_parameters: copied as they are ...
+_PACKED_AS_IS = {
+    "scale_err": "gyro_scale_error", "scale_corr": "gyro_scale_correlation_s", "norm_gain": "norm_gain",
+    "lever": "lever_arm_m", "gravity": "gravity_mps2", "tau": "accel_lowpass_tau_s", "leak": "lowpass_leak",
+    "rest_gyro_dev": "rest_gyro_deviation", "rest_accel_dev": "rest_accel_deviation",
+    "rest_duration": "rest_min_duration_s", "rest_max_rate": "rest_max_rate", "init_max_rate": "init_max_rate",
+    "bias_clip": "bias_clip", "init_duration": "init_duration_s", "init_timeout": "init_timeout_s",
+    "max_dt": "max_dt_s", "gyro_range": "gyro_range", "heading_cap": "heading_variance_cap",
+    "reacq_corr": "reacquire_correlation_s", "reacq_tilt": "reacquire_tilt_std", "reacq_min": "reacquire_min_s",
+    "clip_hold": "clip_holdoff_s",
+}
+# ... squared (a standard deviation or noise density becomes a variance) ...
+_PACKED_SQUARED = {
+    "gyro_nd2": "gyro_noise_density", "accel_nd2": "accel_noise_density", "bias_rw2": "gyro_bias_instability",
+    "body_var": "body_accel_std_mps2", "init_bias_var": "initial_bias_std", "init_tilt_var": "initial_tilt_std",
+}
+# ... and bounds for which 0 means unbounded (inf), with the power they are packed at.
+_PACKED_BOUNDS = {
+    "max_corr_rate": ("max_tilt_correction_rate", 1), "motion_bias_rate": ("motion_bias_max_rate", 1),
+    "motion_var_cap": ("max_motion_accel_std_mps2", 2),
+}
+
+
 def pack_parameters(p: EkfParameters):
     """Pack the parameters for the kernel: per-sample constants, SI units.
 
@@ -219,39 +242,15 @@ def pack_parameters(p: EkfParameters):
     """
     packed = _state.new_params()
     v = _state.record(packed)
-    v.gyro_nd2 = p.gyro_noise_density ** 2
-    v.accel_nd2 = p.accel_noise_density ** 2
-    v.bias_rw2 = p.gyro_bias_instability ** 2
-    v.scale_err = p.gyro_scale_error
-    v.scale_corr = p.gyro_scale_correlation_s
-    v.body_var = p.body_accel_std_mps2 ** 2
-    v.norm_gain = p.norm_gain
-    v.lever = p.lever_arm_m
-    v.gravity = p.gravity_mps2
-    v.tau = p.accel_lowpass_tau_s
-    v.leak = p.lowpass_leak
-    v.init_bias_var = p.initial_bias_std ** 2
-    v.init_tilt_var = p.initial_tilt_std ** 2
-    v.rest_gyro_dev = p.rest_gyro_deviation
-    v.rest_accel_dev = p.rest_accel_deviation
-    v.rest_duration = p.rest_min_duration_s
-    v.rest_max_rate = p.rest_max_rate
-    v.init_max_rate = p.init_max_rate
-    v.bias_clip = p.bias_clip
+    for field, name in _PACKED_AS_IS.items():
+        setattr(v, field, getattr(p, name))
+    for field, name in _PACKED_SQUARED.items():
+        setattr(v, field, getattr(p, name) ** 2)
+    for field, (name, power) in _PACKED_BOUNDS.items():
+        bound = getattr(p, name)
+        setattr(v, field, bound ** power if bound > 0 else math.inf)
     v.rest_bias_update = 1.0 if p.rest_bias_update else 0.0
-    v.init_duration = p.init_duration_s
-    v.init_timeout = p.init_timeout_s
-    v.max_dt = p.max_dt_s
-    v.gyro_range = p.gyro_range
     v.gyro_sat = p.saturation_fraction * p.gyro_range if p.gyro_range > 0 else math.inf
     v.accel_sat = p.saturation_fraction * p.accel_range if p.accel_range > 0 else math.inf
-    v.heading_cap = p.heading_variance_cap
-    v.reacq_corr = p.reacquire_correlation_s
-    v.reacq_tilt = p.reacquire_tilt_std
-    v.reacq_min = p.reacquire_min_s
     v.reacq_max = max(p.reacquire_max_s, p.reacquire_min_s)
-    v.clip_hold = p.clip_holdoff_s
-    v.max_corr_rate = p.max_tilt_correction_rate if p.max_tilt_correction_rate > 0 else math.inf
-    v.motion_bias_rate = p.motion_bias_max_rate if p.motion_bias_max_rate > 0 else math.inf
-    v.motion_var_cap = p.max_motion_accel_std_mps2 ** 2 if p.max_motion_accel_std_mps2 > 0 else math.inf
     return packed

@@ -23,7 +23,7 @@ import numpy as np
 
 LOA_Z = 1.96  # two-sided 95 % of a normal distribution
 
-__all__ = ["paired_finite", "pearson_r", "rmse", "mae", "bland_altman", "agreement",
+__all__ = ["paired_finite", "paired_differences", "pearson_r", "rmse", "mae", "bland_altman", "agreement",
            "range_of_motion", "rom_errors", "cmc", "icc", "LOA_Z"]
 
 
@@ -68,7 +68,7 @@ def pearson_r(a, b) -> float:
     Parameters
     ----------
     a, b : array_like, shape (N,)
-        Signals in any one unit.
+        Signals in any one unit; pairs with a NaN are left out (:func:`paired_finite`).
 
     Returns
     -------
@@ -89,38 +89,55 @@ def pearson_r(a, b) -> float:
     return max(-1.0, min(1.0, r))  # rounding can leave |r| a hair above 1
 
 
-def rmse(estimate, reference) -> float:
-    """Compute the root-mean-square of estimate − reference.
-
-    Parameters
-    ----------
-    estimate, reference : array_like, shape (N,)
-        Signals in any one unit; pairs with a NaN are left out (:func:`paired_finite`).
-
-    Returns
-    -------
-    float
-        In the input unit; NaN if no pair.
-    """
-    a, b, _ = paired_finite(estimate, reference)
-    return float(np.sqrt(np.mean((a - b) ** 2))) if a.size else math.nan
-
-
-def mae(estimate, reference) -> float:
-    """Compute the mean absolute difference of estimate and reference.
+def paired_differences(estimate, reference) -> np.ndarray:
+    """Compute ``estimate − reference`` over the pairs where both values are finite.
 
     Parameters
     ----------
     estimate, reference
-        See :func:`rmse`.
+        See :func:`paired_finite`.
+
+    Returns
+    -------
+    ndarray, shape (M,)
+        The differences, in the input unit; empty if no pair.
+    """
+    a, b, _ = paired_finite(estimate, reference)
+    return a - b
+
+
+def rmse(estimate, reference) -> float:
+    """Compute the root-mean-square of estimate − reference (of :func:`paired_differences`).
+
+    Parameters
+    ----------
+    estimate, reference : array_like, shape (N,)
+        Signals in any one unit; pairs with a NaN are left out.
 
     Returns
     -------
     float
         In the input unit; NaN if no pair.
     """
-    a, b, _ = paired_finite(estimate, reference)
-    return float(np.mean(np.abs(a - b))) if a.size else math.nan
+    d = paired_differences(estimate, reference)
+    return float(np.sqrt(np.mean(d ** 2))) if d.size else math.nan
+
+
+def mae(estimate, reference) -> float:
+    """Compute the mean absolute difference of estimate and reference (of :func:`paired_differences`).
+
+    Parameters
+    ----------
+    estimate, reference : array_like, shape (N,)
+        As in :func:`rmse`.
+
+    Returns
+    -------
+    float
+        In the input unit; NaN if no pair.
+    """
+    d = paired_differences(estimate, reference)
+    return float(np.mean(np.abs(d))) if d.size else math.nan
 
 
 def bland_altman(estimate, reference) -> dict:
@@ -129,7 +146,7 @@ def bland_altman(estimate, reference) -> dict:
     Parameters
     ----------
     estimate, reference
-        See :func:`rmse`.
+        See :func:`paired_differences`, whose result is ``d``.
 
     Returns
     -------
@@ -137,8 +154,7 @@ def bland_altman(estimate, reference) -> dict:
         ``bias`` (mean d), ``sd`` (N−1 denominator), ``loa_low``/``loa_high``
         (bias ∓ 1.96·sd), all in the input unit, and ``n``. NaN statistics with fewer than 2 pairs.
     """
-    a, b, _ = paired_finite(estimate, reference)
-    d = a - b
+    d = paired_differences(estimate, reference)
     n = int(d.size)
     if n < 2:
         return {"bias": math.nan, "sd": math.nan, "loa_low": math.nan, "loa_high": math.nan, "n": n}
