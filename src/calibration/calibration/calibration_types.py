@@ -158,8 +158,8 @@ def squat_sides(segments) -> list:
 
     Returns
     -------
-    list of str
-        Subset of ``['r', 'l']``.
+    list of {'r', 'l'}
+        The sides, right first.
     """
     segs = set(segments)
     return [side for side in ("r", "l") if {f"thigh_{side}", f"shank_{side}"} <= segs]

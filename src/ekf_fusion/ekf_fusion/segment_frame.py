@@ -157,6 +157,7 @@ class SegmentFrame:
         Parameters
         ----------
         history : OrientationHistory
+            This sensor's recent EKF estimates.
 
         Returns
         -------

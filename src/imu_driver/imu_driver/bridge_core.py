@@ -301,10 +301,12 @@ class BoardStream:
         if board != self.board_id:
             c["other_board_frames"] += 1
             return None
-        if kind == codec.KIND_ACCEL:
-            return self._on_accel(frame, rx_time_s)
-        if kind == codec.KIND_GYRO:
-            return self._on_gyro(frame, rx_time_s)
+        if kind == codec.KIND_ACCEL or kind == codec.KIND_GYRO:
+            index = self._fresh_index(frame)
+            if index is None:
+                return None
+            on_data = self._on_accel if kind == codec.KIND_ACCEL else self._on_gyro
+            return on_data(index, frame, rx_time_s)
         if kind == codec.KIND_CONFIG:
             _, _, _ver, a_rng, g_rng, rate, dlpf, _flags = frame
             self._set_ranges(a_rng, g_rng, rate, dlpf, "config")
@@ -394,10 +396,7 @@ class BoardStream:
             return None
         return index
 
-    def _on_accel(self, frame, rx_time_s):
-        index = self._fresh_index(frame)
-        if index is None:
-            return None
+    def _on_accel(self, index, frame, rx_time_s):
         c = self.counters
         if index in self._pending_accel:
             c["duplicates"] += 1
@@ -411,10 +410,7 @@ class BoardStream:
                 c["orphan_accel"] += 1
         return None
 
-    def _on_gyro(self, frame, rx_time_s):
-        index = self._fresh_index(frame)
-        if index is None:
-            return None
+    def _on_gyro(self, index, frame, rx_time_s):
         c = self.counters
         pending = self._pending_accel.pop(index, None)
         if pending is None:

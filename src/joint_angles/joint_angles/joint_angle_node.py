@@ -60,6 +60,21 @@ from joint_angles.pairing import STAMP_JUMP_NS, InstantPairing, suppress_uncerta
 
 _DIAG_MIN_INTERVAL_S = 0.01  # recoveries reach /diagnostics at most this often
 _LAG_MEMORY_S = 1.0  # a segment that dropped a late sample this recently is "lagging"
+# The pairing's per-segment problems, warned about once per (problem, segment) a throttle
+# period: event kind -> message from (segment, stamp s, the event's count, its other info).
+_SEGMENT_WARNINGS = {
+    "bad_stamp": lambda seg, stamp, count, info: (
+        f"{seg}: stamp {stamp:.3f} s is more than {STAMP_JUMP_NS * 1e-9:.0f} s from the other "
+        f"segments' ({count} rejected)"),
+    "late": lambda seg, stamp, count, info: (
+        f"{seg}: sample {stamp:.3f} s arrived after its instant was published ({count} dropped so far)"),
+    "deadline": lambda seg, stamp, count, info: (
+        f"{seg}: no sample within {info['deadline_s'] * 1e3:.1f} ms of instant "
+        f"{stamp:.3f} s; its joints are NaN until it returns"),
+    "missed": lambda seg, stamp, count, info: (
+        f"{seg}: its bridge reports no sample in the SYNC window at stamp {stamp:.3f} s; "
+        f"its joints are NaN until it returns"),
+}
 
 
 class JointAngleNode(Node):
@@ -324,25 +339,13 @@ class JointAngleNode(Node):
         """What the pairing reports: one throttled warning per (problem, segment), and the
         diagnostics that must not wait for the next instant."""
         stamp = t_ns * 1e-9
-        if kind == "bad_stamp":
-            self._warn.warning(("bad_stamp", seg), lambda: (
-                f"{seg}: stamp {stamp:.3f} s is more than {STAMP_JUMP_NS * 1e-9:.0f} s from the other "
-                f"segments' ({count} rejected)"))
-        elif kind == "late":
-            self._warn.warning(("late", seg), lambda: (
-                f"{seg}: sample {stamp:.3f} s arrived after its instant was published ({count} dropped so far)"))
-        elif kind == "back":
+        if kind in _SEGMENT_WARNINGS:
+            self._warn.warning((kind, seg), lambda: _SEGMENT_WARNINGS[kind](seg, stamp, count, info))
+        if kind == "back":
             self.get_logger().info(f"{seg}: samples again, its joints resume")
         elif kind == "stamps_jumped_back":
             self.get_logger().warning(f"stamps jumped back to {stamp:.3f} s: pairing restarts")
-        elif kind == "deadline":
-            self._warn.warning(("deadline", seg), lambda: (
-                f"{seg}: no sample within {info['deadline_s'] * 1e3:.1f} ms of instant "
-                f"{stamp:.3f} s; its joints are NaN until it returns"))
         elif kind == "missed":
-            self._warn.warning(("missed", seg), lambda: (
-                f"{seg}: its bridge reports no sample in the SYNC window at stamp {stamp:.3f} s; "
-                f"its joints are NaN until it returns"))
             # Its joints are NaN from that instant on: say so now, not once the instant's other
             # samples are in (they come through the fusion, a few ms behind this report).
             now = time.monotonic()

@@ -287,8 +287,8 @@ class InstantPairing(DeadlineTiming):
 
         Parameters
         ----------
-        now
-            See :meth:`next_due`.
+        now : float
+            Clock time, s; see :meth:`next_due`.
 
         Returns
         -------
@@ -529,7 +529,7 @@ class InstantPairing(DeadlineTiming):
         Parameters
         ----------
         key_ns
-            See :meth:`missed_after`.
+            Instant stamp, ns (as in :meth:`missed_after`).
 
         Returns
         -------
