@@ -166,3 +166,19 @@ def test_bad_launch_arguments_are_refused_in_one_line(args, needle):
 def test_an_undeclared_launch_argument_is_an_error():
     with pytest.raises(KeyError, match="segmnets"):
         fake_launch.expand(RIG, segmnets="all")
+
+
+@pytest.mark.parametrize("path", LAUNCH_FILES, ids=os.path.basename)
+def test_the_params_file_argument_names_the_file_its_node_reads_by_default(path):
+    with fake_launch.installed() as modules:
+        description = fake_launch.load(path).generate_launch_description()
+    declared = {e.name: e for e in description.entities
+                if isinstance(e, modules["launch.actions"].DeclareLaunchArgument)}
+    if "params_file" not in declared:
+        pytest.skip("no params_file argument")
+    files = {p for node in fake_launch.expand(path) for p in node.parameters if isinstance(p, str)}
+    assert len(files) == 1 and os.path.isfile(next(iter(files))), files
+    package, _config, name = next(iter(files)).split(os.sep)[-3:]
+    assert declared["params_file"].default_value == ""
+    assert f"config/{name})" in declared["params_file"].description
+    assert declared["params_file"].description.split(" ")[-2].startswith(package + "'")

@@ -7,8 +7,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from validation.metrics import (LOA_Z, agreement, bland_altman, mae, pearson_r, range_of_motion, rmse,
-                                rom_errors)
+from validation.metrics import (LOA_Z, agreement, bland_altman, mae, paired_differences, pearson_r, range_of_motion,
+                                rmse, rom_errors)
 
 
 def eq17_written_out(a, b):
@@ -112,3 +112,11 @@ def test_range_of_motion_nan_cycle_is_undefined():
 def test_length_mismatch_is_an_error():
     with pytest.raises(ValueError, match="differ in length"):
         rmse([1, 2, 3], [1, 2])
+
+
+def test_paired_differences_leave_out_pairs_with_a_nan_and_refuse_unequal_lengths():
+    d = paired_differences([1.0, np.nan, 3.0, 4.0], [0.5, 2.0, np.inf, 5.0])
+    assert d.tolist() == [0.5, -1.0]
+    assert paired_differences([np.nan], [1.0]).size == 0
+    with pytest.raises(ValueError, match="differ in length"):
+        paired_differences([1.0, 2.0], [1.0])
