@@ -68,7 +68,8 @@ class PyboardSimNode(Node):
                 check_writable_file(self.gt_csv, "parameter 'ground_truth_csv'", overwrite=True)
             except CliError as exc:
                 raise ParameterError(str(exc)) from None
-        p.rtf = declare(self, "real_time_factor", 1.0, "Simulated seconds per wall-clock second; other than 1 the boards sample off their "
+        p.rtf = declare(self, "real_time_factor", 1.0,
+                        "Simulated seconds per wall-clock second; other than 1 the boards sample off their "
                         "announced rate, which a bridge reports (for exercising the bus only).",
                         min_value=0.05, max_value=20.0, **ro)
         p.accel_range = declare(self, "accel_range_g", 8, "Accelerometer full scale, g.",
