@@ -179,7 +179,30 @@ def draw_subject(seed: int, max_mounting_tilt_deg: float = 30.0) -> Subject:
     gives the same subject. ``max_mounting_tilt_deg`` bounds the per-axis rotation of
     each board on top of a random axis-aligned orientation (one of 24).
     """
+    # One generator, drawn in a fixed order (body, lever arms, mountings, wobble, gait,
+    # protocol): every seed's subject depends on that order.
     rng = np.random.default_rng([int(seed), 0x5B])
+    height, lengths, hip_half, ankle_h = _draw_anthropometry(rng)
+    # Ankle joint centre lies ~22 % of foot length in front of the heel; the metatarsal
+    # heads (forefoot rocker) ~72 % (so ~0.50 foot lengths ahead of the ankle).
+    heel = np.array([-0.22 * lengths["foot"], 0.0, -ankle_h])
+    toe = np.array([0.50 * lengths["foot"], 0.0, -ankle_h])
+    lever = _draw_lever_arms(rng, lengths, ankle_h)
+    mounting = _draw_mountings(rng, max_mounting_tilt_deg)
+    wobble = _draw_wobbles(rng)
+    gait, cadence = _draw_gait_style(rng)
+    protocol = _draw_protocol_style(rng)
+    return Subject(seed=int(seed), height_m=height, lengths=lengths,
+                   hip_half_width=hip_half, ankle_height=ankle_h, heel=heel, toe=toe,
+                   lever_arm=lever, mounting=mounting, wobble=wobble, gait=gait, protocol=protocol,
+                   notes={"cadence_steps_per_min": cadence})
+
+
+def _draw_anthropometry(rng):
+    """Draw body height and segment dimensions (Winter's ratios, Bell's hip centres), m.
+
+    Returns ``(height, {"thigh", "shank", "foot"} lengths, hip half width, ankle height)``.
+    """
     height = float(np.clip(rng.normal(1.70, 0.09), 1.50, 1.95))
 
     def ratio(r, cv=0.03):
@@ -189,11 +212,11 @@ def draw_subject(seed: int, max_mounting_tilt_deg: float = 30.0) -> Subject:
     foot = ratio(WINTER_FOOT_LENGTH)
     ankle_h = ratio(WINTER_ANKLE_HEIGHT, 0.08)
     hip_half = BELL_HJC_MEDIOLATERAL * ratio(ASIS_BREADTH_RATIO, 0.06)
-    # Ankle joint centre lies ~22 % of foot length in front of the heel; the metatarsal
-    # heads (forefoot rocker) ~72 % (so ~0.50 foot lengths ahead of the ankle).
-    heel = np.array([-0.22 * foot, 0.0, -ankle_h])
-    toe = np.array([0.50 * foot, 0.0, -ankle_h])
+    return height, {"thigh": thigh, "shank": shank, "foot": foot}, hip_half, ankle_h
 
+
+def _draw_lever_arms(rng, lengths, ankle_h):
+    """Draw each sensor's position in its segment frame (m), per segment of ``SEGMENTS``."""
     lever = {}
     for seg in SEGMENTS:
         side = side_of(seg)
@@ -202,21 +225,29 @@ def draw_subject(seed: int, max_mounting_tilt_deg: float = 30.0) -> Subject:
             lever[seg] = np.array([rng.normal(-0.11, 0.015), rng.normal(0, 0.01), rng.normal(0.07, 0.02)])
         elif seg.startswith("thigh"):  # lateral mid-thigh, on the skin
             lever[seg] = np.array([rng.normal(0.01, 0.02), lat * rng.normal(0.075, 0.01),
-                                   -rng.uniform(0.35, 0.65) * thigh])
+                                   -rng.uniform(0.35, 0.65) * lengths["thigh"]])
         elif seg.startswith("shank"):  # antero-lateral, upper/mid shank
             lever[seg] = np.array([rng.normal(0.02, 0.015), lat * rng.normal(0.05, 0.008),
-                                   -rng.uniform(0.25, 0.55) * shank])
+                                   -rng.uniform(0.25, 0.55) * lengths["shank"]])
         else:  # dorsum of the foot / shoe instep
-            lever[seg] = np.array([rng.uniform(0.12, 0.30) * foot, rng.normal(0, 0.01),
+            lever[seg] = np.array([rng.uniform(0.12, 0.30) * lengths["foot"], rng.normal(0, 0.01),
                                    -ankle_h + rng.uniform(0.045, 0.07)])
+    return lever
 
+
+def _draw_mountings(rng, max_mounting_tilt_deg):
+    """Draw each board's ``q_segment_sensor``: one of the 24 axis-aligned turns, then a tilt."""
     perms = proper_axis_permutations()
     tilt = np.radians(max_mounting_tilt_deg)
     mounting = {}
     for seg in SEGMENTS:
         base = perms[int(rng.integers(0, 24))]
         mounting[seg] = base * Rotation.from_euler("xyz", rng.uniform(-tilt, tilt, 3))
+    return mounting
 
+
+def _draw_wobbles(rng):
+    """Draw each segment's soft-tissue wobble and heel-strike shock (:class:`Wobble`)."""
     wobble = {}
     for seg in SEGMENTS:
         # (wobble Hz, wobble peak deg, wobble peak m/s², heel-strike shock peak m/s², shock Hz)
@@ -237,7 +268,14 @@ def draw_subject(seed: int, max_mounting_tilt_deg: float = 30.0) -> Subject:
                              axis=_unit(rng.normal(size=3)), direction=_unit(rng.normal(size=3)),
                              shock_mps2=float(shock), shock_freq_hz=float(fs),
                              shock_direction=_unit(np.array([0.0, 0.0, 1.0]) + rng.normal(0.0, 0.3, 3)))
+    return wobble
 
+
+def _draw_gait_style(rng):
+    """Draw how the subject walks: cadence, per-curve scale and offset, walkway habits.
+
+    Returns the :class:`GaitStyle` and the cadence (steps/min).
+    """
     # Cadence (steps/min) of adults at self-selected speed ~ 100-120.
     cadence = float(np.clip(rng.normal(108.0, 7.0), 92.0, 125.0))
     scale, offset = {}, {}
@@ -260,7 +298,12 @@ def draw_subject(seed: int, max_mounting_tilt_deg: float = 30.0) -> Subject:
                      stride_offset_sd=float(np.radians(rng.uniform(0.4, 1.0))),
                      walkway_m=float(rng.uniform(8.0, 12.0)), lengths_per_bout=int(rng.integers(2, 5)),
                      stand_s=(3.0, 6.0), turn_strides=float(rng.uniform(1.5, 2.2)))
-    protocol = ProtocolStyle(
+    return gait, cadence
+
+
+def _draw_protocol_style(rng):
+    """Draw how the subject performs the calibration protocol (:class:`ProtocolStyle`)."""
+    return ProtocolStyle(
         abduction_rad=float(np.radians(rng.uniform(18, 32))),
         abduction_rep_s=float(rng.uniform(1.5, 1.9)),
         abduction_flexion_share=float(rng.uniform(0.03, 0.2)),
@@ -290,8 +333,3 @@ def draw_subject(seed: int, max_mounting_tilt_deg: float = 30.0) -> Subject:
         knee_tibial_rotation_share=float(rng.uniform(0.05, 0.15)),
         knee_varus_share=float(rng.uniform(-0.01, 0.03)),
     )
-    return Subject(seed=int(seed), height_m=height,
-                   lengths={"thigh": thigh, "shank": shank, "foot": foot},
-                   hip_half_width=hip_half, ankle_height=ankle_h, heel=heel, toe=toe,
-                   lever_arm=lever, mounting=mounting, wobble=wobble, gait=gait, protocol=protocol,
-                   notes={"cadence_steps_per_min": cadence})
