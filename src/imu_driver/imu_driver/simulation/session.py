@@ -120,23 +120,66 @@ def simulate_session(subject: Subject, rate_hz: float = 100.0, segments=RIGHT_LE
     coupling, curved walking); None or all off gives exactly the session without it.
     """
     segments = tuple(check_segment(s) for s in segments)
-    if not rate_hz > 0 or not math.isfinite(rate_hz):
-        raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
-    if not walk_s >= 0 or not math.isfinite(walk_s):
-        raise ValueError(f"walk_s must be a finite number >= 0, got {walk_s!r}")
+    _check_arguments(rate_hz, walk_s, realism)
     rng = np.random.default_rng([int(seed), int(subject.seed), 0x5E55])
     left_worn = any(side_of(s) == "l" for s in segments)
-    if realism is not None and not isinstance(realism, GaitRealism):
-        raise ValueError(f"realism must be a GaitRealism or None, got {type(realism).__name__}")
     draws = RealismDraws(realism, subject.seed, seed) if realism is not None and realism.enabled else None
     motion = _Motion(subject, walk_s, left_worn, rng, draws, protocol)
     total_s = motion.total_s
     n_out = int(round(total_s * rate_hz)) + 1
     out_t = np.arange(n_out) / rate_hz
 
-    # Pelvis trajectory on the coarse grid.
+    tc, env_c, phase_c, pelvis_pos, compression = _pelvis_path(subject, motion)
+    events, strength = _gait_events(tc, env_c, phase_c, total_s)
+
+    # Exact chain at each sample and ±h for the derivatives.
+    h = min(DERIVATIVE_STEP_S, 0.25 / rate_hz)
+    ts = np.concatenate([out_t - h, out_t, out_t + h])
+    pelvis_s, joints_s, _, _ = motion.at(ts)
+    rot, rel = _orientations(subject, pelvis_s, joints_s)
+    chain = {"ts": ts, "h": h, "n": n_out, "rot": rot, "rel": rel, "joints": joints_s,
+             "p_pelvis": pelvis_pos(ts), "compression": compression(ts),
+             "g_world": np.array([0.0, 0.0, gravity_mps2])}
+    outputs = {k: {} for k in ("orientation", "sensor_orientation", "gyro", "accel", "position",
+                               "sensor_position", "mounting")}
+    for seg in segments:
+        signals = _sensor_signals(subject, seg, chain, strength, events, rng, draws, realism)
+        for k, v in signals.items():
+            outputs[k][seg] = v
+    joint_angles, joint_angles_3d = _joint_angle_outputs(segments, outputs["orientation"], joints_s, n_out)
+
+    info = {"trajectory_rate_hz": TRAJECTORY_RATE_HZ, "derivative_step_s": h,
+            "stride_time_s": subject.gait.stride_time_s, "expected_speed_mps": motion.speed_estimate}
+    if draws is not None:
+        info["realism"] = draws.summary(segments)
+    walk = (tc >= motion.walk_start) & (tc <= total_s)
+    if walk_s > 0 and np.count_nonzero(walk) > 1:
+        p = pelvis_pos(tc[walk])
+        info["mean_walk_speed_mps"] = float(np.sum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1)) / walk_s)
+    return Session(t=out_t, rate_hz=float(rate_hz), segments=segments, phases=motion.phases,
+                   joint_angles=joint_angles, joint_angles_3d=joint_angles_3d, events=events,
+                   subject=subject, seed=int(seed), gravity_mps2=float(gravity_mps2), info=info, **outputs)
+
+
+def _check_arguments(rate_hz, walk_s, realism):
+    """Refuse a non-positive rate, a negative walk or a realism that is not a :class:`GaitRealism`."""
+    if not rate_hz > 0 or not math.isfinite(rate_hz):
+        raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
+    if not walk_s >= 0 or not math.isfinite(walk_s):
+        raise ValueError(f"walk_s must be a finite number >= 0, got {walk_s!r}")
+    if realism is not None and not isinstance(realism, GaitRealism):
+        raise ValueError(f"realism must be a GaitRealism or None, got {type(realism).__name__}")
+
+
+def _pelvis_path(subject, motion):
+    """Integrate the pelvis trajectory on the :data:`TRAJECTORY_RATE_HZ` grid.
+
+    Returns the grid ``tc`` (s), the gait intensity and right-leg gait phase on it, and
+    splines of the pelvis position (m, world) and of the leg compression (m) with the
+    right load share.
+    """
     dt_c = 1.0 / TRAJECTORY_RATE_HZ
-    tc = np.arange(-0.5, total_s + 0.5 + dt_c, dt_c)
+    tc = np.arange(-0.5, motion.total_s + 0.5 + dt_c, dt_c)
     motion.hold_stance_heading(tc, dt_c)
     motion.smooth_progression(tc, dt_c)
     motion.hold_stance_heading(tc, dt_c)
@@ -146,9 +189,18 @@ def simulate_session(subject: Subject, rate_hz: float = 100.0, segments=RIGHT_LE
                                 compliance=True)
     pelvis_pos = CubicSpline(tc, traj_c[:, :3], axis=0)
     compression = CubicSpline(tc, traj_c[:, 3:], axis=0)   # leg compression (m), right load share
+    return tc, env_c, phase_c, pelvis_pos, compression
 
-    # Gait events while walking: initial contact at phase 0, toe off at TOE_OFF_PHASE of
-    # each leg's cycle (Perry & Burnfield: stance 0-62 %).
+
+def _gait_events(tc, env_c, phase_c, total_s):
+    """Initial contacts and toe offs while walking, from the gait phase on the grid ``tc`` (s).
+
+    Initial contact at phase 0, toe off at :data:`TOE_OFF_PHASE` of each leg's cycle (Perry &
+    Burnfield: stance 0-62 %), the left leg half a cycle after the right. Returns the event
+    times per ``'{name}_{side}'`` (s) and, per side, the initial contacts' times (s) with the
+    gait intensity at each.
+    """
+    dt_c = 1.0 / TRAJECTORY_RATE_HZ
     events, strength = {}, {}
     for side, ph in (("r", phase_c), ("l", phase_c + 0.5)):
         for name, shift in (("initial_contact", 0.0), ("toe_off", -TOE_OFF_PHASE)):
@@ -160,41 +212,50 @@ def simulate_session(subject: Subject, rate_hz: float = 100.0, segments=RIGHT_LE
             events[f"{name}_{side}"] = t_event[keep]
             if name == "initial_contact":
                 strength[side] = (t_event[keep], env_c[k + 1][keep])
+    return events, strength
 
-    # Exact chain at each sample and ±h for the derivatives.
-    h = min(DERIVATIVE_STEP_S, 0.25 / rate_hz)
-    ts = np.concatenate([out_t - h, out_t, out_t + h])
-    pelvis_s, joints_s, _, _ = motion.at(ts)
-    rot, rel = _orientations(subject, pelvis_s, joints_s)
-    p_pelvis = pelvis_pos(ts)
-    compress_s = compression(ts)
-    n = n_out
-    orientation, sensor_orientation, gyro, accel, position, sensor_position, mounting = {}, {}, {}, {}, {}, {}, {}
-    g_world = np.array([0.0, 0.0, gravity_mps2])
-    for seg in segments:
-        delta, disp_soft, disp_shock = _wobble(subject, seg, ts, strength, rng)
-        if draws is not None and (realism.soft_tissue or realism.impacts):
-            knee = {side: joints_s[side]["knee"][:, 0] for side in ("r", "l")}
-            delta, disp = draws.sensor_on_segment(seg, ts, strength, events, knee, delta, disp_soft, disp_shock)
-        else:
-            disp = disp_soft + disp_shock
-        q_sensor = quat_mul(quat_mul(rot[seg], Rotation.from_rotvec(delta).as_quat()),
-                            subject.mounting[seg].as_quat())
-        p_sensor = p_pelvis + rel[seg] + quat_apply(rot[seg], subject.lever_arm[seg] + disp)
-        p_origin = p_pelvis + rel[seg]
-        if side_of(seg) is not None:
-            p_sensor[:, 2] -= _leg_compression(side_of(seg), p_sensor - p_pelvis, rel, compress_s)
-            p_origin[:, 2] -= _leg_compression(side_of(seg), rel[seg], rel, compress_s)
-        q_prev, q_now, q_next = q_sensor[:n], q_sensor[n:2 * n], q_sensor[2 * n:]
-        gyro[seg] = quat_to_rotvec(quat_mul(quat_conj(q_prev), q_next)) / (2.0 * h)
-        acc_world = (p_sensor[2 * n:] - 2.0 * p_sensor[n:2 * n] + p_sensor[:n]) / (h * h)
-        accel[seg] = quat_apply(quat_conj(q_now), acc_world + g_world)
-        orientation[seg] = Rotation.from_quat(rot[seg][n:2 * n])
-        sensor_orientation[seg] = Rotation.from_quat(q_now)
-        position[seg] = p_origin[n:2 * n]
-        sensor_position[seg] = p_sensor[n:2 * n]
-        mounting[seg] = subject.mounting[seg]
 
+def _sensor_signals(subject, seg, chain, strength, events, rng, draws, realism):
+    """One sensor's pose and true signals from the chain at each sample and ±h.
+
+    ``chain`` holds the times ``ts`` (3N: samples − h, samples, samples + h), ``h`` (s),
+    ``n`` (N), the segment orientations ``rot`` (scalar-last quaternions, world) and
+    origins ``rel`` relative to the pelvis, the joint angles, the pelvis position
+    ``p_pelvis``, the leg ``compression`` and gravity ``g_world`` (m/s², world). Returns the
+    segment's orientation, sensor orientation, gyro (rad/s) and accel (m/s², sensor frame),
+    segment origin and sensor position (m, world) and mounting at the N samples.
+    """
+    ts, h, n, rot, rel = chain["ts"], chain["h"], chain["n"], chain["rot"], chain["rel"]
+    p_pelvis, compress_s = chain["p_pelvis"], chain["compression"]
+    delta, disp_soft, disp_shock = _wobble(subject, seg, ts, strength, rng)
+    if draws is not None and (realism.soft_tissue or realism.impacts):
+        knee = {side: chain["joints"][side]["knee"][:, 0] for side in ("r", "l")}
+        delta, disp = draws.sensor_on_segment(seg, ts, strength, events, knee, delta, disp_soft, disp_shock)
+    else:
+        disp = disp_soft + disp_shock
+    q_sensor = quat_mul(quat_mul(rot[seg], Rotation.from_rotvec(delta).as_quat()),
+                        subject.mounting[seg].as_quat())
+    p_sensor = p_pelvis + rel[seg] + quat_apply(rot[seg], subject.lever_arm[seg] + disp)
+    p_origin = p_pelvis + rel[seg]
+    if side_of(seg) is not None:
+        p_sensor[:, 2] -= _leg_compression(side_of(seg), p_sensor - p_pelvis, rel, compress_s)
+        p_origin[:, 2] -= _leg_compression(side_of(seg), rel[seg], rel, compress_s)
+    q_prev, q_now, q_next = q_sensor[:n], q_sensor[n:2 * n], q_sensor[2 * n:]
+    acc_world = (p_sensor[2 * n:] - 2.0 * p_sensor[n:2 * n] + p_sensor[:n]) / (h * h)
+    return {"gyro": quat_to_rotvec(quat_mul(quat_conj(q_prev), q_next)) / (2.0 * h),
+            "accel": quat_apply(quat_conj(q_now), acc_world + chain["g_world"]),
+            "orientation": Rotation.from_quat(rot[seg][n:2 * n]),
+            "sensor_orientation": Rotation.from_quat(q_now),
+            "position": p_origin[n:2 * n],
+            "sensor_position": p_sensor[n:2 * n],
+            "mounting": subject.mounting[seg]}
+
+
+def _joint_angle_outputs(segments, orientation, joints_s, n):
+    """The contract joint angles the worn ``segments`` give (rad, (N,)) and every joint's 3 angles (N, 3).
+
+    ``joints_s`` holds the joint angles at the 3N chain times; the samples are the middle N.
+    """
     names_present = joint_angles_from_orientations({s: orientation[s][:1] for s in segments})
     cols = {"hip_flexion": ("hip", 0), "hip_adduction": ("hip", 1), "hip_rotation": ("hip", 2),
             "knee_flexion": ("knee", 0), "ankle_dorsiflexion": ("ankle", 0)}
@@ -203,20 +264,7 @@ def simulate_session(subject: Subject, rate_hz: float = 100.0, segments=RIGHT_LE
         joint, k = cols[name[:-2]]
         joint_angles[name] = joints_s[name[-1]][joint][n:2 * n, k].copy()
     joint_angles_3d = {(j, s): joints_s[s][j][n:2 * n].copy() for s in ("r", "l") for j in ("hip", "knee", "ankle")}
-
-    info = {"trajectory_rate_hz": TRAJECTORY_RATE_HZ, "derivative_step_s": h,
-            "stride_time_s": subject.gait.stride_time_s, "expected_speed_mps": motion.speed_estimate}
-    if draws is not None:
-        info["realism"] = draws.summary(segments)
-    walk = (tc >= motion.walk_start) & (tc <= total_s)
-    if walk_s > 0 and np.count_nonzero(walk) > 1:
-        p = pelvis_pos(tc[walk])
-        info["mean_walk_speed_mps"] = float(np.sum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1)) / walk_s)
-    return Session(t=out_t, rate_hz=float(rate_hz), segments=segments, phases=motion.phases,
-                   orientation=orientation, sensor_orientation=sensor_orientation, mounting=mounting,
-                   gyro=gyro, accel=accel, joint_angles=joint_angles, joint_angles_3d=joint_angles_3d,
-                   position=position, sensor_position=sensor_position, events=events,
-                   subject=subject, seed=int(seed), gravity_mps2=float(gravity_mps2), info=info)
+    return joint_angles, joint_angles_3d
 
 
 def _wobble(subject, seg, ts, strength, rng):
