@@ -381,8 +381,6 @@ def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_
         covariance; the prior's value means the data said nothing) and
         ``poorly_determined_axes`` (above :data:`GYRO_SCALE_SD_WARN_PCT`).
     """
-    from scipy.optimize import least_squares
-    from scipy.stats import chi2
     if max_residual_deg is None:
         max_residual_deg = MAX_GYRO_FIT_RESIDUAL_DEG
     if initial is None:
@@ -393,14 +391,36 @@ def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_
         return initial, _not_determined({"used": False, "turns": 0,
                                          "reason": "positions without their window in the recording"})
     pos = sorted(positions, key=lambda p: p.window[0])
-    m = len(pos)
-    u = np.array([p.accel_mean for p in pos])                                     # (m, 3)
-    sigma = np.sqrt(np.array([p.accel_std ** 2 / p.n for p in pos]) + FACE_MEAN_FLOOR_M_S2 ** 2)
-    n0 = np.array([face_vector(p.face) for p in pos])
-    perp = np.array([_perpendicular_axes(n) for n in n0])                          # (m, 2, 3)
+    turns, turn_from = _turns_between(t, gyro_nominal, pos)
+    info = {"method": "joint", "positions": len(pos), "turns": len(turns), "used": len(turns) >= min_turns}
+    if not info["used"]:
+        info["reason"] = f"{len(turns)} usable turns between the faces"
+        return initial, _not_determined(info)
+    problem = _JointProblem(pos, turns, turn_from, g)
+    sol, tilt_sd = _solve_joint(problem, initial)
+    info["placement_tilt_prior_deg"] = float(np.degrees(tilt_sd))
+    o, a, k, n = problem.unpack(sol.x)
+    if not _joint_fit_consistent(problem, sol, info, max_residual_deg):
+        return initial, _not_determined(info)
+    _joint_uncertainty(sol, info)
+    by_face = pooled_by_face(positions)
+    fit = SensorFit(o, np.linalg.inv(a), _gyro_bias(by_face), "least-squares-joint", gyro_correction=k)
+    fit.residuals = _residuals(fit, by_face, g)
+    fit.residuals["placement_tilt_rms_deg"] = info["face_tilt_rms_deg"]
+    fit.residuals["accel_residual_std_m_s2"] = float(np.hypot(fit.residuals["accel_norm_rms_m_s2"],
+                                                              g * info["accel_cross_axis_se_max_pct"] / 100))
+    fit.residuals["cross_axis_max"] = float(np.max(np.abs((a - np.diag(np.diag(a)))) / np.diag(a)[None, :]))
+    return fit, info
+
+
+def _turns_between(t, gyro_nominal, pos):
+    """Bias-corrected turns between consecutive positions, with the index of each turn's first position.
+
+    Per turn: the sample intervals (s) and the angular velocity less the bias interpolated between
+    the two positions' gyro means (rad/s). A turn over a gap in ``t`` is left out."""
     dt_nom = float(np.median(np.diff(t)))
     turns, turn_from = [], []
-    for ia in range(m - 1):
+    for ia in range(len(pos) - 1):
         (a0, a1), (b0, b1) = pos[ia].window, pos[ia + 1].window
         i0, i1 = a1 - 1, b0 + 1
         if i1 - i0 < 3 or np.any(np.diff(t[i0:i1]) > 1.5 * dt_nom):
@@ -410,61 +430,88 @@ def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_
         w = gyro_nominal[i0:i1] - (1.0 - s)[:, None] * ba - s[:, None] * bb
         turns.append((np.diff(t[i0:i1]), w))
         turn_from.append(ia)
-    turn_from = np.array(turn_from, dtype=int)
-    info = {"method": "joint", "positions": m, "turns": len(turns), "used": len(turns) >= min_turns}
-    if not info["used"]:
-        info["reason"] = f"{len(turns)} usable turns between the faces"
-        return initial, _not_determined(info)
-    prior_sd = np.where(np.eye(3, dtype=bool), DATASHEET_SCALE_SD, DATASHEET_CROSS_AXIS_SD).ravel()
+    return turns, np.array(turn_from, dtype=int)
+
+
+class _JointProblem:
+    """Whitened residuals of the joint fit over its parameter vector ``p``.
+
+    ``p``: accelerometer offset (3, m/s²), ``A − I`` (9), ``K − I`` (9), then two tilt angles (rad)
+    per position about the axes perpendicular to its face."""
+
+    def __init__(self, pos, turns, turn_from, g):
+        self.m, self.turns, self.turn_from, self.g = len(pos), turns, turn_from, g
+        self.u = np.array([p.accel_mean for p in pos])                                     # (m, 3)
+        self.sigma = np.sqrt(np.array([p.accel_std ** 2 / p.n for p in pos]) + FACE_MEAN_FLOOR_M_S2 ** 2)
+        self.n0 = np.array([face_vector(p.face) for p in pos])
+        self.perp = np.array([_perpendicular_axes(n) for n in self.n0])                   # (m, 2, 3)
+        self.prior_sd = np.where(np.eye(3, dtype=bool), DATASHEET_SCALE_SD, DATASHEET_CROSS_AXIS_SD).ravel()
+
+    def unpack(self, p):
+        """Offset ``o``, matrices ``A`` and ``K`` and the tilted unit face vectors of ``p``."""
+        tilts = p[21:].reshape(self.m, 2)
+        n = self.n0 + tilts[:, :1] * self.perp[:, 0] + tilts[:, 1:] * self.perp[:, 1]
+        return p[:3], np.eye(3) + p[3:12].reshape(3, 3), np.eye(3) + p[12:21].reshape(3, 3), \
+            n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    def turn_errors(self, k, n):
+        """Per turn, the first position's gravity direction turned by the gyro minus the next one's."""
+        return _integrated_turns(self.turns, k).inv().apply(n[self.turn_from]) - n[self.turn_from + 1]
+
+    def residuals(self, p, tilt_sd):
+        """Every residual in units of its standard deviation (face means, priors, turns)."""
+        o, a, k, n = self.unpack(p)
+        return np.concatenate([((self.u - (self.g * n @ a.T + o)) / self.sigma).ravel(), p[3:12] / self.prior_sd,
+                               p[12:21] / self.prior_sd, p[21:] / tilt_sd,
+                               self.turn_errors(k, n).ravel() / TURN_DIRECTION_SD_RAD])
+
+
+def _solve_joint(problem, initial):
+    """Solve the joint fit from ``initial`` (Levenberg-Marquardt); returns the solution and the tilt prior (rad)."""
+    from scipy.optimize import least_squares
     # The placement scatter (the tilts' prior) starts from the six faces' estimate, which is rough
     # (one opposite-face pair per axis). Too small, it pulls every tilt to its nominal face and
     # fails the χ² check although the data are good; so while the fitted tilts' rms exceeds the
     # prior by more than 10 % the fit is repeated with that rms (empirical Bayes, increasing only:
     # shrinkage keeps the fitted rms below a prior that is large enough).
     tilt_sd = max(np.radians(initial.residuals.get("placement_tilt_rms_deg", 0.0)), MIN_PLACEMENT_TILT_SD_RAD)
-
-    def unpack(p):
-        tilts = p[21:].reshape(m, 2)
-        n = n0 + tilts[:, :1] * perp[:, 0] + tilts[:, 1:] * perp[:, 1]
-        return p[:3], np.eye(3) + p[3:12].reshape(3, 3), np.eye(3) + p[12:21].reshape(3, 3), \
-            n / np.linalg.norm(n, axis=1, keepdims=True)
-
-    def turn_errors(k, n):
-        return _integrated_turns(turns, k).inv().apply(n[turn_from]) - n[turn_from + 1]
-
-    def residuals(p):
-        o, a, k, n = unpack(p)
-        return np.concatenate([((u - (g * n @ a.T + o)) / sigma).ravel(), p[3:12] / prior_sd,
-                               p[12:21] / prior_sd, p[21:] / tilt_sd,
-                               turn_errors(k, n).ravel() / TURN_DIRECTION_SD_RAD])
-
-    p0 = np.zeros(21 + 2 * m)
+    p0 = np.zeros(21 + 2 * problem.m)
     p0[:3] = initial.accel_offset_m_s2
     p0[3:12] = (np.linalg.inv(initial.accel_correction) - np.eye(3)).ravel()
-    sol = least_squares(residuals, p0, method="lm")
+    sol = least_squares(problem.residuals, p0, method="lm", args=(tilt_sd,))
     for _ in range(PLACEMENT_PRIOR_ITERATIONS):
         fitted = float(np.sqrt(np.mean(sol.x[21:] ** 2)))
         if fitted <= 1.1 * tilt_sd:
             break
         tilt_sd = min(fitted, MAX_PLACEMENT_TILT_SD_RAD)
-        sol = least_squares(residuals, sol.x, method="lm")
-    info["placement_tilt_prior_deg"] = float(np.degrees(tilt_sd))
-    o, a, k, n = unpack(sol.x)
-    turn_err = turn_errors(k, n)
+        sol = least_squares(problem.residuals, sol.x, method="lm", args=(tilt_sd,))
+    return sol, tilt_sd
+
+
+def _joint_fit_consistent(problem, sol, info, max_residual_deg) -> bool:
+    """Record the joint fit's residuals and χ² in ``info``; False (with a ``reason``) when they refuse it."""
+    from scipy.stats import chi2
+    o, a, k, n = problem.unpack(sol.x)
+    turn_err = problem.turn_errors(k, n)
     info["direction_residual_rms_deg"] = float(np.degrees(np.sqrt(np.mean(np.sum(turn_err ** 2, 1)) / 2.0)))
-    info["face_residual_rms_m_s2"] = float(np.sqrt(np.mean((u - (g * n @ a.T + o)) ** 2)))
+    info["face_residual_rms_m_s2"] = float(np.sqrt(np.mean((problem.u - (problem.g * n @ a.T + o)) ** 2)))
     info["face_tilt_rms_deg"] = float(np.degrees(np.sqrt(np.mean(sol.x[21:] ** 2))))
     info["chi2"] = float(2.0 * sol.cost)
     # Consistency: the residuals are in units of their standard deviations and every prior term
     # comes with its parameter, so the total is χ² with as many degrees of freedom as readings
     # and turn constraints; a knock or an unseen gap during a turn shows as a far larger value.
-    n_obs = 3 * m + 2 * len(turns)
+    n_obs = 3 * problem.m + 2 * len(problem.turns)
     info["chi2_limit"] = float(chi2.ppf(CHI2_REFUSAL_QUANTILE, n_obs))
     if info["direction_residual_rms_deg"] > max_residual_deg or info["chi2"] > info["chi2_limit"]:
         info.update(used=False, reason=f"turns not explained ({info['direction_residual_rms_deg']:.2f}° rms, "
                                        f"χ² {info['chi2']:.0f} > {info['chi2_limit']:.0f} for {n_obs} readings): "
                                        f"handled with gaps or knocks")
-        return initial, _not_determined(info)
+        return False
+    return True
+
+
+def _joint_uncertainty(sol, info):
+    """Record the joint fit's standard errors (%) in ``info`` and name the poorly determined gyro axes."""
     # Standard errors from the Gauss-Newton covariance (residuals are in units of their SD), i.e.
     # the posterior's: an entry the data do not constrain keeps its prior SD.
     cov = np.linalg.pinv(sol.jac.T @ sol.jac)
@@ -477,14 +524,6 @@ def fit_jointly(t, accel_nominal, gyro_nominal, positions, g: float = GRAVITY_M_
     info["gyro_cross_axis_sd_pct"] = (100 * se[12:21].reshape(3, 3)).round(4).tolist()
     info["poorly_determined_axes"] = [ax for ax, sd in zip("xyz", info["gyro_scale_sd_pct"])
                                       if sd > GYRO_SCALE_SD_WARN_PCT]
-    by_face = pooled_by_face(positions)
-    fit = SensorFit(o, np.linalg.inv(a), _gyro_bias(by_face), "least-squares-joint", gyro_correction=k)
-    fit.residuals = _residuals(fit, by_face, g)
-    fit.residuals["placement_tilt_rms_deg"] = info["face_tilt_rms_deg"]
-    fit.residuals["accel_residual_std_m_s2"] = float(np.hypot(fit.residuals["accel_norm_rms_m_s2"],
-                                                              g * info["accel_cross_axis_se_max_pct"] / 100))
-    fit.residuals["cross_axis_max"] = float(np.max(np.abs((a - np.diag(np.diag(a)))) / np.diag(a)[None, :]))
-    return fit, info
 
 
 def _not_determined(info):
