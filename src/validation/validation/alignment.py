@@ -265,6 +265,29 @@ def estimate_lag(t_est, est, t_ref, ref, *, rate_hz: float, max_lag_s: float | N
     LagSearchError
         When no lag qualifies.
     """
+    lags, per_joint = _joint_curves(t_est, est, t_ref, ref, rate_hz)
+    allowed = _allowed_lags(per_joint, lags, max_lag_s, min_overlap_fraction)
+    curve, chosen, allowed = _combined_curve(per_joint, allowed)
+    joints = tuple(joints[p[0]] for p in chosen) if joints else tuple(str(p[0]) for p in chosen)
+    idx = np.flatnonzero(allowed)
+    lo_i, hi_i = idx[0], idx[-1]
+    best = int(idx[np.nanargmax(curve[idx])])
+    peak = float(curve[best])
+    lag = _refined_lag(curve, lags, best, lo_i, hi_i, rate_hz)
+    comp_r, comp_lag = _competitor(curve, lags, best, lo_i, hi_i)
+    search = f"searched {lags[lo_i]:.2f} … {lags[hi_i]:.2f} s"
+    clear, msg = _verdict(peak, lag, comp_r, comp_lag, search, joints)
+    return LagResult(lag_s=lag, peak_r=peak, competitor_r=comp_r, competitor_lag_s=comp_lag, clear=clear,
+                     message=msg, search_lo_s=float(lags[lo_i]), search_hi_s=float(lags[hi_i]),
+                     joints=tuple(joints), lags_s=lags[lo_i:hi_i + 1], curve_r=curve[lo_i:hi_i + 1])
+
+
+def _joint_curves(t_est, est, t_ref, ref, rate_hz):
+    """Per shared joint, Pearson's r between estimate and reference at every lag of the uniform grids.
+
+    Returns the lags (s) and, per joint that varies in both recordings, ``(index, r per lag,
+    overlapping valid samples per lag, valid estimate samples, valid reference samples)``.
+    """
     est = np.asarray(est, dtype=float).reshape(len(t_est), -1)
     ref = np.asarray(ref, dtype=float).reshape(len(t_ref), -1)
     if est.shape[1] != ref.shape[1] or est.shape[1] == 0:
@@ -294,6 +317,11 @@ def estimate_lag(t_est, est, t_ref, ref, *, rate_hz: float, max_lag_s: float | N
         per_joint.append((j, np.clip(curve, -1.0, 1.0), n, me.sum(), mr.sum()))
     if not per_joint:
         raise LagSearchError("every shared joint is constant or NaN in one recording")
+    return lags, per_joint
+
+
+def _allowed_lags(per_joint, lags, max_lag_s, min_overlap_fraction):
+    """Mask of the lags within ``max_lag_s`` whose overlap keeps ``min_overlap_fraction`` of the shorter recording."""
     valid_e = max(p[3] for p in per_joint)
     valid_r = max(p[4] for p in per_joint)
     count = np.max([p[2] for p in per_joint], axis=0)
@@ -304,6 +332,15 @@ def estimate_lag(t_est, est, t_ref, ref, *, rate_hz: float, max_lag_s: float | N
     if not allowed.any():
         rng = f" within ±{max_lag_s:g} s" if max_lag_s is not None else ""
         raise LagSearchError(f"no lag{rng} gives an overlap of {min_overlap_fraction:.0%} of the shorter recording")
+    return allowed
+
+
+def _combined_curve(per_joint, allowed):
+    """Mean correlation per lag over the joints whose own peak reaches ``MIN_PEAK_R`` (else all).
+
+    Returns the curve (NaN where not allowed), the joints used and the allowed lags with a
+    finite correlation.
+    """
     # The lag is common to every joint, but a joint the estimator gets wrong only adds
     # noise: combine the joints that correlate on their own, else all of them.
     with np.errstate(invalid="ignore"):
@@ -316,19 +353,22 @@ def estimate_lag(t_est, est, t_ref, ref, *, rate_hz: float, max_lag_s: float | N
         total = np.nansum(stack, axis=0)
         used = np.isfinite(stack).sum(axis=0)
         curve = np.where(allowed & (used > 0), total / np.maximum(used, 1), np.nan)
-    allowed &= np.isfinite(curve)
-    joints = tuple(joints[p[0]] for p in chosen) if joints else tuple(str(p[0]) for p in chosen)
-    idx = np.flatnonzero(allowed)
-    lo_i, hi_i = idx[0], idx[-1]
-    best = int(idx[np.nanargmax(curve[idx])])
-    peak = float(curve[best])
-    # Sub-sample refinement: parabola through the peak and its neighbours.
+    return curve, chosen, allowed & np.isfinite(curve)
+
+
+def _refined_lag(curve, lags, best, lo_i, hi_i, rate_hz):
+    """Lag of the peak at index ``best``, refined by a parabola through it and its neighbours (s)."""
     lag = float(lags[best])
     if lo_i < best < hi_i and np.isfinite(curve[best - 1]) and np.isfinite(curve[best + 1]):
         c0, c1, c2 = curve[best - 1], curve[best], curve[best + 1]
         denom = c0 - 2 * c1 + c2
         if denom < 0:
             lag += float(np.clip(0.5 * (c0 - c2) / denom, -0.5, 0.5)) / rate_hz
+    return lag
+
+
+def _competitor(curve, lags, best, lo_i, hi_i):
+    """Correlation and lag (s) of the best peak outside the main lobe around ``best`` (NaN if none)."""
     # Main lobe: walk down from the peak to the first local minimum on each side.
     left = best
     while left > lo_i and curve[left - 1] <= curve[left]:
@@ -340,26 +380,21 @@ def estimate_lag(t_est, est, t_ref, ref, *, rate_hz: float, max_lag_s: float | N
     outside = outside[np.isfinite(curve[outside])] if outside.size else outside
     if outside.size:
         comp_i = int(outside[np.argmax(curve[outside])])
-        comp_r, comp_lag = float(curve[comp_i]), float(lags[comp_i])
-    else:
-        comp_r, comp_lag = math.nan, math.nan
+        return float(curve[comp_i]), float(lags[comp_i])
+    return math.nan, math.nan
+
+
+def _verdict(peak, lag, comp_r, comp_lag, search, joints):
+    """Whether the peak is clear of its competitor (``MIN_PEAK_R``, ``MIN_PEAK_MARGIN``), and the one-line message."""
     margin = peak - comp_r if np.isfinite(comp_r) else math.inf
-    search = f"searched {lags[lo_i]:.2f} … {lags[hi_i]:.2f} s"
     if peak < MIN_PEAK_R:
-        clear = False
-        msg = f"no clear correlation peak: best r = {peak:.2f} at lag {lag:.3f} s ({search})"
-    elif margin < MIN_PEAK_MARGIN and not (margin >= 0.25 * MIN_PEAK_MARGIN
-                                           and (1.0 - comp_r) >= RESIDUAL_RATIO * (1.0 - peak)):
-        clear = False
-        msg = (f"no clear correlation peak: r = {peak:.3f} at lag {lag:.3f} s but r = {comp_r:.3f} at "
-               f"{comp_lag:.3f} s ({search}; periodic gait: give the lag or bound the search)")
-    else:
-        clear = True
-        comp = f", next peak r = {comp_r:.3f} at {comp_lag:.3f} s" if np.isfinite(comp_r) else ""
-        msg = f"lag {lag:.3f} s, r = {peak:.3f}{comp} ({search}; from {', '.join(joints)})"
-    return LagResult(lag_s=lag, peak_r=peak, competitor_r=comp_r, competitor_lag_s=comp_lag, clear=clear,
-                     message=msg, search_lo_s=float(lags[lo_i]), search_hi_s=float(lags[hi_i]),
-                     joints=tuple(joints), lags_s=lags[lo_i:hi_i + 1], curve_r=curve[lo_i:hi_i + 1])
+        return False, f"no clear correlation peak: best r = {peak:.2f} at lag {lag:.3f} s ({search})"
+    if margin < MIN_PEAK_MARGIN and not (margin >= 0.25 * MIN_PEAK_MARGIN
+                                         and (1.0 - comp_r) >= RESIDUAL_RATIO * (1.0 - peak)):
+        return False, (f"no clear correlation peak: r = {peak:.3f} at lag {lag:.3f} s but r = {comp_r:.3f} at "
+                       f"{comp_lag:.3f} s ({search}; periodic gait: give the lag or bound the search)")
+    comp = f", next peak r = {comp_r:.3f} at {comp_lag:.3f} s" if np.isfinite(comp_r) else ""
+    return True, f"lag {lag:.3f} s, r = {peak:.3f}{comp} ({search}; from {', '.join(joints)})"
 
 
 @dataclass
