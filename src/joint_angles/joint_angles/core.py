@@ -323,31 +323,13 @@ class JointAngleEstimator:
         return dict(zip(_COUNTER_NAMES, (int(v) for v in self._counters)))
 
     def heading_correction(self, segment: str) -> float:
-        """Return the current heading correction ``psi`` of ``segment`` relative to its proximal one.
-
-        Parameters
-        ----------
-        segment : str
-
-        Returns
-        -------
-        float
-            rad; 0 for a segment without correction (pelvis).
-        """
+        """The current heading correction ``psi`` (rad) of ``segment`` relative to its proximal
+        segment; 0 for a segment without correction (the pelvis)."""
         c = self._link_of.get(segment)
         return 0.0 if c is None else float(self._fstate[c, 0])
 
     def heading_updates(self, segment: str) -> int:
-        """Count the observations that have corrected the heading of ``segment`` so far.
-
-        Parameters
-        ----------
-        segment : str
-
-        Returns
-        -------
-        int
-        """
+        """How many observations have corrected the heading of ``segment`` so far (0 for the pelvis)."""
         c = self._link_of.get(segment)
         return 0 if c is None else int(self._fstate[c, 5])
 
