@@ -285,6 +285,13 @@ def run_cli(main, argv=None, expected=(), interrupt_grace_s: float = 1.0, exit_p
             sys.stderr.flush()
         except (OSError, ValueError):
             pass
+        # multiprocessing's own exit hook still runs (workers joined, their semaphores
+        # released), or its resource tracker warns of leaked semaphores after the exit.
+        mp_exit = getattr(sys.modules.get("multiprocessing.util"), "_exit_function", None)
+        if mp_exit is None and "multiprocessing.util" in sys.modules:
+            sys.exit(code)
+        if mp_exit is not None:
+            mp_exit()
         os._exit(code)
     sys.exit(code)
 
