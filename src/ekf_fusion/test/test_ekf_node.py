@@ -257,7 +257,11 @@ def test_runs_as_its_own_process(ctx):
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(rig.node)
     try:
-        assert spin_until(executor, lambda: rig.node.count_subscribers("/pelvis/imu/data_raw") >= 1, 20.0)
+        # Every stream matched first: samples sent before the node has the calibration are
+        # dropped by design, and imu/data published before the rig's subscription matched is lost.
+        assert spin_until(executor, lambda: rig.node.count_subscribers("/pelvis/imu/data_raw") >= 1
+                          and rig.node.count_subscribers("/pelvis/calibration") >= 1
+                          and rig.node.count_publishers("/pelvis/imu/data") >= 1, 20.0)
         rig.send_calibration("pelvis", Rotation.identity(), 20)
         for i in range(120):
             rig.send_raw("pelvis", i, Rotation.identity())
