@@ -30,6 +30,7 @@ from .anatomical import (PHASE_STATIC, AnatomicalCalibration, CalibrationError, 
 from .gait_calibration import (AxisEstimate, GaitThresholds, axis_at_extension, knee_flexion, find_strides,
                                foot_progression_heading, leg_heading, leg_signs, principal_horizontal_axis,
                                progression_heading, segment_axis, walking_data)
+from .gait_ties import sensor_worlds, tie_leg
 
 METHOD_FULL = "full"
 METHOD_STANDING_WALKING = "standing_walking"
@@ -278,16 +279,18 @@ def calibrate_without_protocol(t, gyro, accel, segments, th: CalibrationThreshol
                                f"{gait.min_strides} per leg, straight at first)", redo=[PHASE_WALKING])
     if walking is not None:
         _check_worn(segments, gyro_g, walking, dt)
-    strides = {}
+    strides, flexion = {}, {}
     for side in ("r", "l"):
         segs = [s for s in segments if side_of(s) == side]
         if not segs:
             continue
-        h, unc, method, strides[side] = _leg(side, segs, t, gyro, accel, gyro_g, g_frames, result, walking,
-                                             abductions, th, gait)
+        h, unc, method, strides[side], flexion[side] = _leg(side, segs, t, gyro, accel, gyro_g, g_frames, result,
+                                                            walking, abductions, th, gait)
         headings.update(h)
         result.uncertainty_deg.update(unc)
         result.method.update(method)
+    ref = (s0 + s1 - 1) // 2
+    _tie_legs(t, gyro, accel, segments, g_frames, result, walking, ref, flexion, headings, th)
     if "pelvis" in segments:
         headings["pelvis"] = _pelvis(t, gyro, accel, g_frames, result, walking, strides, gait)
     for seg in segments:
@@ -295,7 +298,6 @@ def calibrate_without_protocol(t, gyro, accel, segments, th: CalibrationThreshol
         result.quality[seg]["method"] = result.method[seg]
         result.quality[seg]["heading_in_gravity_frame_deg"] = float(np.degrees(headings[seg]))
         result.quality[seg]["heading_uncertainty_deg"] = result.uncertainty_deg[seg]
-    ref = (s0 + s1 - 1) // 2
     result.reference_index, result.reference_time = int(ref), float(t[ref])
     result.phases = {PHASE_STATIC: (float(t[s0]), float(t[s1 - 1]))}
     for name, (a, b) in abductions.items():
@@ -303,6 +305,28 @@ def calibrate_without_protocol(t, gyro, accel, segments, th: CalibrationThreshol
     if walking is not None:
         result.phases[PHASE_WALKING] = (float(t[walking.blocks[0][0]]), float(t[walking.blocks[-1][1] - 1]))
     return result
+
+
+def _tie_legs(t, gyro, accel, segments, g_frames, result, walking, ref, flexion, headings, th):
+    """Join each standing + walking leg across its knee and ankle (:func:`calibration.gait_ties.tie_leg`)."""
+    if walking is None:
+        return
+    legs = {side: [s for s in segments if side_of(s) == side and result.method.get(s) == METHOD_STANDING_WALKING]
+            for side in ("r", "l")}
+    legs = {side: segs for side, segs in legs.items() if len(segs) > 1}
+    if not legs:
+        return
+    usable = walking.mask & ~walking.turn
+    members = [s for segs in legs.values() for s in segs]
+    worlds = sensor_worlds(t, gyro, accel, members, ref)
+    bad = {s: an._bad_samples(gyro[s], accel[s], th) for s in members}
+    for side, segs in legs.items():
+        heads = {s: headings[s] for s in segs}
+        unc = {s: result.uncertainty_deg[s] for s in segs}
+        heads, unc = tie_leg(side, segs, t, gyro, accel, result.gyro_bias, g_frames, worlds, ref, usable, bad,
+                             flexion.get(side), heads, unc, result.quality)
+        headings.update(heads)
+        result.uncertainty_deg.update(unc)
 
 
 def _check_worn(segments, gyro_g, walking, dt, min_valid=0.5, min_rate_rad_s=0.3):
@@ -356,19 +380,19 @@ def _protocol_movements(t, gyro, still, after, segments, bias, th, methods):
 def _leg(side, segs, t, gyro, accel, gyro_g, g_frames, result, walking, abductions, th, gait):
     """Headings, uncertainties and methods of one leg's segments, and its strides."""
     abd = abductions.get(abduction_phase(side))
-    walk_h, walk_unc, strides = {}, {}, []
+    walk_h, walk_unc, strides, flexion = {}, {}, [], None
     if walking is not None:
         try:
-            walk_h, walk_unc, strides = _leg_from_walking(side, segs, t, gyro, accel, result.gyro_bias, g_frames,
-                                                          gyro_g, walking, result.quality, gait)
+            walk_h, walk_unc, strides, flexion = _leg_from_walking(side, segs, t, gyro, accel, result.gyro_bias,
+                                                                   g_frames, gyro_g, walking, result.quality, gait)
         except CalibrationError:
             if abd is None:
                 raise
     if abd is None:
-        return walk_h, walk_unc, {s: METHOD_STANDING_WALKING for s in segs}, strides
+        return walk_h, walk_unc, {s: METHOD_STANDING_WALKING for s in segs}, strides, flexion
     abd_h = _leg_from_abduction(side, segs, t, gyro, accel, g_frames, result, abd, th)
     heads, unc, methods = _thesis_leg(side, segs, walk_h, walk_unc, abd_h, result, th)
-    return heads, unc, methods, strides
+    return heads, unc, methods, strides, flexion
 
 
 def _thesis_leg(side, segs, walk_h, walk_unc, abd_h, result, th):
@@ -428,7 +452,7 @@ def _leg_from_walking(side, segs, t, gyro, accel, bias, g_frames, gyro_g, walkin
     axes = {s: segment_axis(s, gyro_g[s], strides, gait) for s in segs}
     signs, evidence = leg_signs(t, {s: gyro_g[s] for s in segs}, axes, walking, gait)
     heads, unc = {}, {}
-    extension = _axes_at_extension(side, segs, t, gyro_g, axes, signs, strides, quality, gait)
+    extension, flexion = _axes_at_extension(side, segs, t, gyro_g, axes, signs, strides, quality, gait)
     for s in segs:
         heads[s] = leg_heading(axes[s], signs[s])
         unc[s] = axes[s].uncertainty_deg
@@ -455,7 +479,7 @@ def _leg_from_walking(side, segs, t, gyro, accel, bias, g_frames, gyro_g, walkin
                            "walking_sagittal_share": axes[s].plane_share})
         quality[s].setdefault("heading_from", "walking axis")
         quality[s].update({f"walking_{k}": v for k, v in evidence.items()})
-    return heads, unc, strides
+    return heads, unc, strides, flexion
 
 
 def _axes_at_extension(side, segs, t, gyro_g, axes, signs, strides, quality, gait):
@@ -468,7 +492,7 @@ def _axes_at_extension(side, segs, t, gyro_g, axes, signs, strides, quality, gai
     pooled axis."""
     thigh, shank = f"thigh_{side}", f"shank_{side}"
     if thigh not in segs or shank not in segs:
-        return {}
+        return {}, None
     y_rate = {s: signs[s] * gyro_g[s][:, :2] @ np.array([np.cos(axes[s].psi), np.sin(axes[s].psi)])
               for s in (thigh, shank)}
     theta = knee_flexion(t, y_rate[thigh], y_rate[shank], strides)
@@ -485,4 +509,4 @@ def _axes_at_extension(side, segs, t, gyro_g, axes, signs, strides, quality, gai
                            "walking_extension_correction_deg": ext.correction_deg,
                            "walking_extension_spread_deg": ext.spread_deg,
                            "walking_extension_strides_used": ext.strides_used})
-    return out
+    return out, theta

@@ -111,29 +111,39 @@ def _errors(cal, session):
             for s in SEGMENTS}
 
 
-def _pooled_error(cal, session, seg):
-    """Heading error (deg) the segment's pooled walking axis would have given."""
+def _turned_error(cal, session, seg, key):
+    """Heading error (deg) the segment would have had with the heading in ``quality[key]``."""
     q = cal.quality[seg]
-    turn = np.radians(q["heading_in_gravity_frame_deg"] - q["walking_axis_heading_deg"])
+    turn = np.radians(q["heading_in_gravity_frame_deg"] - q[key])
     return float(inclination_heading_error_deg(Rotation.from_euler("z", turn) * cal.segment_from_sensor[seg],
                                                session.mounting[seg])[1])
 
 
-def test_shanks_with_a_coupled_knee_are_calibrated_at_extension():
-    """Simulated subject with gait realism (tibial rotation and varus coupled to knee flexion, soft
-    tissue, impacts, curved path): the shanks' pooled walking axes are turned by the coupled
-    rotation; at knee extension they are within a few degrees, and within the stated uncertainty."""
-    session = _realistic(0)
-    t, gyro, accel = session.t, session.gyro, session.accel
-    cal = calibrate_recording(t, gyro, accel, SEGMENTS)
+@pytest.mark.parametrize("seed", [0, 7])
+def test_legs_with_a_coupled_knee_are_calibrated_at_extension_and_joined_at_the_joints(seed):
+    """Simulated subjects with gait realism (tibial rotation and varus coupled to knee flexion, soft
+    tissue, impacts, curved path). The shanks' pooled walking axes are turned by the coupled
+    rotation, the axes at knee extension much less; the knee and ankle ties then join each leg,
+    and every leg segment ends within 5° of its true heading, within its stated uncertainty
+    (subject 7's left shank and foot are 6.6° and 7.1° off from their own axes alone, 4.0° and
+    4.5° joined)."""
+    session = _realistic(seed)
+    cal = calibrate_recording(session.t, session.gyro, session.accel, SEGMENTS)
     err = _errors(cal, session)
     for seg in ("shank_r", "shank_l", "foot_r", "foot_l", "thigh_r", "thigh_l"):
         assert cal.method[seg] == METHOD_STANDING_WALKING
-        assert cal.quality[seg]["heading_from"] == "walking axis at knee extension", seg
-        assert err[seg] < 7.0, (seg, err[seg])
+        assert cal.quality[seg]["heading_from"] == "walking axis at knee extension + joint ties", seg
+        assert err[seg] < 5.0, (seg, err[seg])
         assert err[seg] < 2.5 * cal.uncertainty_deg[seg], (seg, err[seg], cal.uncertainty_deg[seg])
     for seg in ("shank_r", "shank_l"):
-        assert _pooled_error(cal, session, seg) > err[seg] + 3.0, seg
+        assert _turned_error(cal, session, seg, "walking_axis_heading_deg") > err[seg] + 3.0, seg
+    for seg in ("shank_r", "shank_l", "foot_r", "foot_l"):
+        q = cal.quality[seg]
+        joint = "knee" if seg.startswith("shank") else "ankle"
+        assert q[f"walking_{joint}_tie_uncertainty_deg"] < 5.0
+        assert 0.0 < q[f"walking_{joint}_tie_residual_m_s2"] < 3.0
+    if seed == 7:
+        assert max(_turned_error(cal, session, s, "walking_own_heading_deg") for s in ("shank_l", "foot_l")) > 5.0
 
 
 def test_pelvis_turning_soon_after_standing_is_calibrated_from_the_walk_around_the_turn():

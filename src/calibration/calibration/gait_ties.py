@@ -1,0 +1,141 @@
+"""One leg's walking headings joined across the knee and ankle (:mod:`calibration.joint_constraint`).
+
+Plain numpy/scipy, no ROS; a step of the standing + walking calibration
+(:mod:`calibration.recording_calibration`). Each sensor's tilt is tracked through the
+recording by the EKF core (:mod:`ekf_fusion.filter`, the filter the EKF node runs, with its
+defaults); the knee ties thigh to shank, the ankle shank to foot, and the leg's headings are
+the weighted least-squares fit of the own estimates and the ties
+(:func:`calibration.joint_constraint.fuse_leg_headings`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from marcha_common.rotations import rotation_from_wxyz
+
+from .joint_constraint import fuse_leg_headings, joint_tie, standing_relative_heading
+
+__all__ = ["TieThresholds", "sensor_worlds", "tie_leg"]
+
+
+@dataclass(frozen=True)
+class TieThresholds:
+    """Joint-tie settings (units in the names)."""
+
+    lowpass_hz: float = 5.0            # gait below it; soft-tissue ringing (10-20 Hz) above
+    max_walking_s: float = 30.0        # walking used, from its start (each filter's heading drifts)
+    heading_floor_deg: float = 1.0     # a tie's model error: tilt errors, soft tissue, a moving joint centre
+    max_spread_deg: float = 10.0       # a tie whose jackknife spread is larger is not used
+
+
+def sensor_worlds(t, gyro, accel, segments, reference_index: int) -> dict:
+    """Track each sensor's orientation in its own filter world.
+
+    Parameters
+    ----------
+    t : ndarray, shape (N,)
+        Sample times, s.
+    gyro, accel : dict of str to ndarray, shape (N, 3)
+        Sensor-frame rad/s and m/s² (NaN where missing).
+    segments : sequence of str
+    reference_index : int
+        The standing instant.
+
+    Returns
+    -------
+    dict of str to (ndarray (N, 3, 3), float)
+        Segment → (``R_world_sensor`` per sample, NaN where the filter has none; the filter's
+        orientation at ``reference_index`` as a rotation, for the standing yaw).
+    """
+    from ekf_fusion.filter import run_filter_batch
+    out = {}
+    for s in segments:
+        res = run_filter_batch(np.asarray(t, float), gyro[s], accel[s], covariance=False)
+        q = np.asarray(res.q, float)
+        ok = np.asarray(res.valid, bool) & np.all(np.isfinite(q), axis=1)
+        mats = np.full((len(t), 3, 3), np.nan)
+        if np.any(ok):
+            mats[ok] = rotation_from_wxyz(q[ok]).as_matrix()
+        out[s] = mats
+    return out
+
+
+def _world_yaw_of_g(r_world_sensor, q_g_sensor) -> float:
+    """Yaw (rad) of ``G``'s x axis in the filter world: ``R_W_sensor · q_G_sensor⁻¹`` is a yaw."""
+    m = r_world_sensor @ q_g_sensor.inv().as_matrix()
+    return float(np.arctan2(m[1, 0], m[0, 0]))
+
+
+def tie_leg(side, segs, t, gyro, accel, bias, g_frames, worlds, reference_index, usable, bad, flexion,
+            heads, unc, quality, th: TieThresholds = TieThresholds()) -> tuple:
+    """Fuse one leg's own walking headings with its knee and ankle ties.
+
+    Parameters
+    ----------
+    side : str
+        ``"r"`` or ``"l"``.
+    segs : sequence of str
+        The leg's segments.
+    t, gyro, accel, bias, g_frames
+        The recording (sensor frame), gyro biases (rad/s) and ``q_G_sensor`` per segment.
+    worlds : dict
+        :func:`sensor_worlds`.
+    reference_index : int
+        The standing instant.
+    usable : ndarray of bool, shape (N,)
+        Straight walking.
+    bad : dict of str to ndarray of bool
+        NaN or clipped samples per segment.
+    flexion : ndarray, shape (N,), or None
+        The leg's knee flexion (rad), for the thigh sensor's slide with it.
+    heads, unc : dict
+        Own headings (rad) and 1-σ uncertainties (deg); updated for the fused segments.
+    quality : dict
+        Per-segment quality dicts; the ties' figures are added.
+    th : TieThresholds, optional
+
+    Returns
+    -------
+    heads, unc : dict
+        The leg's fused headings (rad) and uncertainties (deg); unchanged without a usable tie.
+    """
+    chain = [s for s in (f"thigh_{side}", f"shank_{side}", f"foot_{side}") if s in segs]
+    dt = float(np.median(np.diff(t)))
+    start = int(np.argmax(usable)) if np.any(usable) else 0
+    window = usable.copy()
+    window[start + int(round(th.max_walking_s / dt)):] = False
+    ties = {}
+    for prox, dist in zip(chain[:-1], chain[1:]):
+        mask = window & ~bad[prox] & ~bad[dist]
+        theta = flexion if (prox.startswith("thigh") and flexion is not None) else None
+        tie = joint_tie(t, (gyro[prox] - bias[prox], accel[prox], worlds[prox]),
+                        (gyro[dist] - bias[dist], accel[dist], worlds[dist]), mask, theta, th.lowpass_hz)
+        joint = "knee" if prox.startswith("thigh") else "ankle"
+        if tie is None or not np.isfinite(tie.spread_deg) or tie.spread_deg > th.max_spread_deg:
+            quality[dist][f"walking_{joint}_tie"] = "not used: too little walking or too scattered"
+            continue
+        ref_p, ref_d = worlds[prox][reference_index], worlds[dist][reference_index]
+        if not (np.all(np.isfinite(ref_p)) and np.all(np.isfinite(ref_d))):
+            continue
+        rel = standing_relative_heading(tie, _world_yaw_of_g(ref_p, g_frames[prox]),
+                                        _world_yaw_of_g(ref_d, g_frames[dist]))
+        sd = float(np.hypot(tie.spread_deg, th.heading_floor_deg))
+        ties[(prox, dist)] = (rel, sd)
+        quality[dist].update({f"walking_{joint}_tie_relative_heading_deg": float(np.degrees(rel)),
+                              f"walking_{joint}_tie_uncertainty_deg": sd,
+                              f"walking_{joint}_tie_residual_m_s2": tie.residual_m_s2,
+                              f"walking_{joint}_centre_from_{prox}_m": [float(v) for v in tie.r_proximal],
+                              f"walking_{joint}_centre_from_{dist}_m": [float(v) for v in tie.r_distal]})
+    if not ties:
+        return heads, unc
+    members = sorted({s for pair in ties for s in pair}, key=chain.index)
+    fused, fused_unc = fuse_leg_headings(members, {s: heads[s] for s in members}, {s: unc[s] for s in members},
+                                         ties)
+    for s in members:
+        quality[s]["walking_own_heading_deg"] = float(np.degrees(heads[s]))
+        quality[s]["heading_from"] = f"{quality[s].get('heading_from', 'walking axis')} + joint ties"
+    heads.update(fused)
+    unc.update(fused_unc)
+    return heads, unc
