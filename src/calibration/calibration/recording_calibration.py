@@ -30,7 +30,7 @@ from .anatomical import (PHASE_STATIC, AnatomicalCalibration, CalibrationError, 
 from .gait_calibration import (AxisEstimate, GaitThresholds, axis_at_extension, knee_flexion, find_strides,
                                foot_progression_heading, leg_heading, leg_signs, principal_horizontal_axis,
                                progression_heading, segment_axis, walking_data)
-from .gait_ties import sensor_worlds, tie_leg
+from .gait_ties import TieThresholds, sensor_worlds, tie_leg
 
 METHOD_FULL = "full"
 METHOD_STANDING_WALKING = "standing_walking"
@@ -317,14 +317,19 @@ def _tie_legs(t, gyro, accel, segments, g_frames, result, walking, ref, flexion,
     if not legs:
         return
     usable = walking.mask & ~walking.turn
+    # The filters run only as far as the ties look (a long recording is not tracked to its end).
+    dt = float(np.median(np.diff(t)))
+    stop = min(t.size, int(np.argmax(usable)) + int(round((TieThresholds().max_walking_s + 1.0) / dt)))
     members = [s for segs in legs.values() for s in segs]
-    worlds = sensor_worlds(t, gyro, accel, members, ref)
-    bad = {s: an._bad_samples(gyro[s], accel[s], th) for s in members}
+    t_c, gyro_c, accel_c = t[:stop], {s: gyro[s][:stop] for s in members}, {s: accel[s][:stop] for s in members}
+    worlds = sensor_worlds(t_c, gyro_c, accel_c, members, ref)
+    bad = {s: an._bad_samples(gyro_c[s], accel_c[s], th) for s in members}
     for side, segs in legs.items():
         heads = {s: headings[s] for s in segs}
         unc = {s: result.uncertainty_deg[s] for s in segs}
-        heads, unc = tie_leg(side, segs, t, gyro, accel, result.gyro_bias, g_frames, worlds, ref, usable, bad,
-                             flexion.get(side), heads, unc, result.quality)
+        knee = flexion.get(side)
+        heads, unc = tie_leg(side, segs, t_c, gyro_c, accel_c, result.gyro_bias, g_frames, worlds, ref,
+                             usable[:stop], bad, None if knee is None else knee[:stop], heads, unc, result.quality)
         headings.update(heads)
         result.uncertainty_deg.update(unc)
 
