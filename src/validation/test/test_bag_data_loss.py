@@ -115,6 +115,12 @@ class LiveRecording:
             self.proc.wait()
 
 
+def _bag_files(bag: Path) -> list:
+    """The bag folder's files, without the recorder's own atomic metadata write in flight
+    (``metadata.yaml.tmp`` exists for an instant each time it rewrites the live metadata)."""
+    return sorted(p.name for p in bag.iterdir() if p.name != "metadata.yaml.tmp")
+
+
 def gap_free_prefix(bag: Path) -> int:
     stamps = sorted((header_stamp_ns(m.data) - 5_000_000_000) // 5_000_000
                     for m in BagReader(bag).messages([TOPIC], ordered=False))
@@ -127,10 +133,10 @@ def test_a_bag_being_recorded_is_refused_by_repair_play_and_readers(ctx, tmp_pat
     rec = LiveRecording(ctx, bag)
     try:
         rec.publish_for(1.5)
-        files = sorted(p.name for p in bag.iterdir())
+        files = _bag_files(bag)
         out = cli("repair", bag)
         assert_one_line(out, 2, bag, "being written by validation record", f"pid {rec.proc.pid}", "stop it")
-        assert sorted(p.name for p in bag.iterdir()) == files  # nothing swapped, no .orig
+        assert _bag_files(bag) == files  # nothing swapped, no .orig
         with pytest.raises(BagError, match="being written by validation record"):
             BagReader(bag)
         assert_one_line(cli("play", bag), 2, "being written")
