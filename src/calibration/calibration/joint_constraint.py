@@ -130,7 +130,7 @@ def joint_tie(t, proximal, distal, mask, flexion=None, lowpass_hz: float = 5.0, 
     flexion : ndarray, shape (N,), optional
         Joint flexion, rad, for a proximal sensor that slides with it (the thigh).
     lowpass_hz, chunk_s, min_run_s, iterations
-        Low-pass cut-off (Hz), jackknife chunk (s), shortest run used (s), alternations.
+        Low-pass cut-off (Hz), jackknife chunk (s), shortest run used (s), rounds of Huber weights.
 
     Returns
     -------
