@@ -107,7 +107,8 @@ def tie_leg(side, segs, t, gyro, accel, bias, g_frames, worlds, reference_index,
     window = usable.copy()
     window[start + int(round(th.max_walking_s / dt)):] = False
     ties = {}
-    for prox, dist in zip(chain[:-1], chain[1:]):
+    joints = ((f"thigh_{side}", f"shank_{side}"), (f"shank_{side}", f"foot_{side}"))
+    for prox, dist in ((p, d) for p, d in joints if p in segs and d in segs):   # only segments that share a joint
         mask = window & ~bad[prox] & ~bad[dist]
         theta = flexion if (prox.startswith("thigh") and flexion is not None) else None
         tie = joint_tie(t, (gyro[prox] - bias[prox], accel[prox], worlds[prox]),

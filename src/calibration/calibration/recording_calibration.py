@@ -372,7 +372,7 @@ def _protocol_movements(t, gyro, still, after, segments, bias, th, methods):
     dt = float(np.median(np.diff(t)))
     abductions, protocol_blocks = {}, []
     for a, b in _movement_blocks(t, still, after, th):
-        if (b - a) * dt > th.max_movement_s:
+        if (b - a) * dt > th.max_movement_s or _is_gait(t, gyro, bias, segments, a, b):
             continue
         kind = pd._classify_movement({s: pd._activity(t, gyro[s], bias[s], a, b) for s in segments}, th)
         if kind is not None:
@@ -380,6 +380,24 @@ def _protocol_movements(t, gyro, still, after, segments, bias, th, methods):
             if kind.startswith("abduction") and METHOD_THESIS in methods:
                 abductions.setdefault(kind, (a, b))
     return abductions, protocol_blocks
+
+
+def _is_gait(t, gyro, bias, segments, a, b, min_strides: int = 4) -> bool:
+    """Whether the block ``[a, b)`` is walking: a leg segment swings at least ``min_strides`` times
+    at a stride's period about one axis (a protocol movement's few repetitions do not). With few
+    sensors worn, one leg's walk can otherwise pass for an abduction of it."""
+    usable = np.zeros(t.size, dtype=bool)
+    usable[a:b] = True
+    for seg in (s for name in ("shank", "thigh", "foot") for s in segments if s.startswith(name)):
+        w = gyro[seg][a:b] - bias[seg]
+        w = w[np.all(np.isfinite(w), axis=1)]
+        if w.shape[0] < 10:
+            continue
+        axis = np.linalg.eigh(w.T @ w)[1][:, -1]        # the dominant rotation axis, sensor frame
+        rate = np.where(usable, np.nan_to_num(gyro[seg] - bias[seg]) @ axis, 0.0)
+        if len(find_strides(t, rate, usable)) >= min_strides:
+            return True
+    return False
 
 
 def _leg(side, segs, t, gyro, accel, gyro_g, g_frames, result, walking, abductions, th, gait):

@@ -160,3 +160,17 @@ def test_pelvis_turning_soon_after_standing_is_calibrated_from_the_walk_around_t
     strict = GaitThresholds(min_progression_s=q["walking_progression_straight_s"] + 5.0)
     with pytest.raises(CalibrationError, match=r"segment pelvis: only .* s of walking outside turns.*walk straight"):
         calibrate_recording(session.t, session.gyro, session.accel, SEGMENTS, gait=strict)
+
+
+@pytest.mark.parametrize("segments", [("pelvis", "thigh_r", "shank_r"), ("pelvis", "shank_r", "foot_r")])
+def test_one_leg_walking_is_not_taken_for_its_abduction(segments):
+    """With only one leg worn (no other leg to show a stance), 20 s of walking that ends the
+    recording looks like one protocol-length movement of that leg about a horizontal axis: it is
+    walking (it swings at a stride's period many times), calibrated as standing + walking, not
+    refused as a failed abduction."""
+    session = _realistic(0)
+    cal = calibrate_recording(session.t, {s: session.gyro[s] for s in segments},
+                              {s: session.accel[s] for s in segments}, segments)
+    assert all(cal.method[s] == METHOD_STANDING_WALKING for s in segments)
+    assert "abduction_r" not in cal.phases
+    assert float(inclination_heading_error_deg(cal.segment_from_sensor["pelvis"], session.mounting["pelvis"])[1]) < 4.0
