@@ -541,6 +541,7 @@ class CalibrationNode(Node):
         and the interpreter would otherwise wait for that scan before it exits)."""
         if self._worker is not None:
             processes = list((getattr(self._worker, "_processes", None) or {}).values())
+            _quiet_exit_wakeup(self._worker)
             self._worker.shutdown(wait=False, cancel_futures=True)
             if terminate:
                 for proc in processes:
@@ -556,6 +557,26 @@ class CalibrationNode(Node):
     def destroy_node(self):
         self._stop_worker(terminate=True)
         return super().destroy_node()
+
+
+def _quiet_exit_wakeup(pool):
+    """Let the interpreter's exit hook wake ``pool``'s manager thread without an EBADF traceback.
+
+    ``concurrent.futures``' exit hook checks that the thread's wake-up pipe is open, then writes
+    to it; the thread, ending after a shutdown, may close the pipe between the two. A write
+    that finds it closed only means the thread has ended, which is what the hook waits for."""
+    wakeup = getattr(pool, "_executor_manager_thread_wakeup", None)
+    if wakeup is None:
+        return
+    send = wakeup.wakeup
+
+    def wake(send=send):
+        try:
+            send()
+        except (OSError, ValueError):
+            pass
+
+    wakeup.wakeup = wake
 
 
 def main(args=None):
