@@ -281,6 +281,24 @@ def test_a_damaged_opcode_loses_nothing(written, tmp_path, opcode, record):
     assert_reads_whole(damaged)
 
 
+@pytest.mark.parametrize("grow", [8, 16, 64])
+def test_a_chunk_records_length_reaching_into_the_next_record_is_not_kept_as_read(written, tmp_path, grow):
+    """A records length a few bytes too long still decompresses (the frame ends where it
+    ends); the bytes after it belong to the next record, and a chunk rewritten with them is
+    one other readers refuse. The repair takes the record's own length instead."""
+    bag, sent, chunks, _ = written
+    ci = chunks[20]
+    at = ci.chunk_start_offset + 45   # the records length, after the "zstd" compression name
+
+    def lengthen(d):
+        d[at:at + 8] = (int.from_bytes(d[at:at + 8], "little") + grow).to_bytes(8, "little")
+        return d
+    damaged = damaged_copy(bag, tmp_path / "d", lengthen)
+    repair_bag(damaged)
+    assert contents(damaged) == sent
+    assert_reads_whole(damaged)
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_random_flips_in_chunks_and_truncations(written, tmp_path, data):

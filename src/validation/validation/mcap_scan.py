@@ -135,12 +135,22 @@ def _message_index(buf, p: int, end: int):
 
 
 def decompress(compression: bytes, data: bytes, usize: int) -> bytes:
+    """A chunk's records from its compressed bytes: one whole frame and nothing after it.
+
+    Bytes after the frame mean the extent read for the chunk is wrong (a damaged length
+    field reaching into the next record); other readers refuse such a chunk, so it is refused
+    here too. Raises on any fault."""
     if compression == b"zstd":
         import zstandard
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=max(1, min(usize, 1 << 31)))
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=max(1, min(usize, 1 << 31)),
+                                                       allow_extra_data=False)
     if compression == b"lz4":
         import lz4.frame
-        return lz4.frame.decompress(data)
+        dec = lz4.frame.LZ4FrameDecompressor()
+        body = dec.decompress(data)
+        if not dec.eof or dec.unused_data:
+            raise ValueError("lz4 frame incomplete or followed by other bytes")
+        return body
     return bytes(data)
 
 
