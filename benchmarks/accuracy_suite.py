@@ -107,7 +107,7 @@ def thesis_angles(t, streams_min_max, segments):
 
 
 def run_subject(seed: int, segments: tuple, walk_s: float, study_dir: str, thesis_dir: str = "",
-                realism: str = "off", protocol: str = "full") -> dict:
+                realism: str = "off", protocol: str = "full", walkway_m=None) -> dict:
     from calibration.sensor_model import calibrate_board
     from imu_driver.simulation import write_ground_truth_csv
     from validation.pipeline import run_pipeline
@@ -118,7 +118,8 @@ def run_subject(seed: int, segments: tuple, walk_s: float, study_dir: str, thesi
 
     from imu_driver.simulation.realism import GaitRealism
     session, streams, model = simulated_raw_streams(seed, segments, walk_s, calibrated=False, return_model=True,
-                                                    realism=GaitRealism.parse(realism), protocol=protocol)
+                                                    realism=GaitRealism.parse(realism), protocol=protocol,
+                                                    walkway_m=walkway_m)
     nominal = dict(streams)
     min_max = {}
     for seg in segments:
@@ -358,6 +359,9 @@ def main() -> int:
     ap.add_argument("--protocol", choices=("full", "standing_walking", "thesis"), default="full",
                     help="what the simulated subjects do before walking: the full protocol, standing still only, "
                          "or the thesis's standing + hip abduction (reprocess mode)")
+    ap.add_argument("--walkway", type=float, default=None,
+                    help="straight walking between turns, m (default: each subject's own, 8-12 m); "
+                         "--walk 10 --walkway 4 is a short lab recording: 4-5 strides per leg, a 180° turn")
     ap.add_argument("--no-thesis", action="store_true",
                     help="skip the side-by-side row of the thesis's algorithm as published")
     args = ap.parse_args()
@@ -375,6 +379,8 @@ def main() -> int:
         args.walk = 60.0 * args.walk_min
     minutes = int(args.walk // 60.0)
     live = args.mode == "live"
+    if live and args.walkway is not None:
+        ap.error("--walkway: reprocess mode only")
     if live:
         args.no_thesis = True
     if args.protocol != "full":
@@ -399,7 +405,7 @@ def main() -> int:
                                 args.realism): s for s in seeds}
         else:
             futs = {pool.submit(run_subject, s, segments, args.walk, study_dir, thesis_dir, args.realism,
-                                args.protocol): s
+                                args.protocol, args.walkway): s
                     for s in seeds}
         for k, fut in enumerate(as_completed(futs), 1):
             s = futs[fut]
@@ -420,7 +426,8 @@ def main() -> int:
                       trial_figures=False)
     n_ok = len(seeds) - len(failed)
     print(f"\naccuracy over {n_ok} of {len(seeds)} simulated subjects (seeds {seeds[0]}..{seeds[-1]}), "
-          f"{args.walk:g} s walking each, segments {', '.join(segments)}"
+          f"{args.walk:g} s walking each" + (f" ({args.walkway:g} m between turns)" if args.walkway else "")
+          + f", segments {', '.join(segments)}"
           + (f", realism {realism.describe()}" if realism.enabled else "") + f"; {time.monotonic() - t0:.0f} s wall")
     if live:
         print("\n== marcha, live graph (validation demo: virtual CAN, bridges, calibration, EKFs, joint angles, "
@@ -441,7 +448,8 @@ def main() -> int:
     for s, why in failed.items():
         print(f"subject {s}: not scored: {why}")
     with open(os.path.join(os.path.abspath(args.out), "accuracy_suite.json"), "w") as fh:
-        json.dump({"mode": args.mode, "walk_s": args.walk, "realism": realism.describe(), "seeds": seeds,
+        json.dump({"mode": args.mode, "walk_s": args.walk, "walkway_m": args.walkway, "realism": realism.describe(),
+                   "seeds": seeds,
                    "failed": failed, "per_joint": per,
                    "thesis_per_joint": thesis, "hip3d_rmse_per_minute": hip3d, "protocol": args.protocol,
                    "heading_error_deg": headings,

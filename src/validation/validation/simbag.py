@@ -34,9 +34,13 @@ def ideal_sensor_calibrations(model, segments) -> dict:
 
 
 @functools.lru_cache(maxsize=4)
-def _simulate(seed, segments, walk_s, rate_hz, realism=None, protocol="full"):
+def _simulate(seed, segments, walk_s, rate_hz, realism=None, protocol="full", walkway_m=None):
+    import dataclasses
+
     from imu_driver.simulation import Mpu6050Model, draw_subject, simulate_session
     subject = draw_subject(seed)
+    if walkway_m is not None:
+        subject = dataclasses.replace(subject, gait=dataclasses.replace(subject.gait, walkway_m=float(walkway_m)))
     session = simulate_session(subject, rate_hz=rate_hz, segments=segments, walk_s=walk_s, seed=seed,
                                realism=realism, protocol=protocol)
     return session, Mpu6050Model(accel_range_g=8, gyro_range_dps=1000, seed=seed)
@@ -44,17 +48,19 @@ def _simulate(seed, segments, walk_s, rate_hz, realism=None, protocol="full"):
 
 def simulated_raw_streams(seed: int = 1, segments=contract.RIGHT_LEG_SEGMENTS, walk_s: float = 10.0,
                           rate_hz: float = 100.0, calibrated: bool = True, return_model: bool = False,
-                          realism=None, protocol: str = "full"):
+                          realism=None, protocol: str = "full", walkway_m=None):
     """(session, {seg: (accel m/s² (N,3), gyro rad/s (N,3))}) of one simulated subject.
 
     ``protocol``: what the subject does before walking (``simulate_session``'s ``protocol``).
+    ``walkway_m``: the straight length between turns, m (None: the subject's own, 8-12 m).
 
     ``calibrated``: as a bridge with each board's sensor calibration file publishes them
     (:func:`ideal_sensor_calibrations`); else nominal scaling (no calibration file).
     The simulated session is cached per arguments (treat it as read-only). ``realism``: an
     ``imu_driver.simulation.realism.GaitRealism`` (None: off).
     """
-    session, model = _simulate(int(seed), tuple(segments), float(walk_s), float(rate_hz), realism, str(protocol))
+    session, model = _simulate(int(seed), tuple(segments), float(walk_s), float(rate_hz), realism, str(protocol),
+                              None if walkway_m is None else float(walkway_m))
     cals = ideal_sensor_calibrations(model, segments)
     streams = {}
     for seg in segments:
