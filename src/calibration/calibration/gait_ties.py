@@ -68,6 +68,24 @@ def _world_yaw_of_g(r_world_sensor, q_g_sensor) -> float:
     return float(np.arctan2(m[1, 0], m[0, 0]))
 
 
+def _usable(tie, th: TieThresholds) -> bool:
+    return tie is not None and bool(np.isfinite(tie.spread_deg)) and tie.spread_deg <= th.max_spread_deg
+
+
+def _slide_or_rigid(slide, rigid, th: TieThresholds):
+    """The knee tie with the thigh sensor's slide with flexion, unless the walking cannot carry it.
+
+    The flexion is known within whole strides only, so a short recording leaves the slide's
+    three extra unknowns few samples; a fit that then matches the two centre accelerations
+    worse than the rigid model over more samples has found a wrong minimum.
+    """
+    if not _usable(slide, th):
+        return rigid
+    if _usable(rigid, th) and slide.residual_m_s2 > rigid.residual_m_s2:
+        return rigid
+    return slide
+
+
 def tie_leg(side, segs, t, gyro, accel, bias, g_frames, worlds, reference_index, usable, bad, flexion,
             heads, unc, quality, th: TieThresholds = TieThresholds()) -> tuple:
     """Fuse one leg's own walking headings with its knee and ankle ties.
@@ -111,10 +129,13 @@ def tie_leg(side, segs, t, gyro, accel, bias, g_frames, worlds, reference_index,
     for prox, dist in ((p, d) for p, d in joints if p in segs and d in segs):   # only segments that share a joint
         mask = window & ~bad[prox] & ~bad[dist]
         theta = flexion if (prox.startswith("thigh") and flexion is not None) else None
-        tie = joint_tie(t, (gyro[prox] - bias[prox], accel[prox], worlds[prox]),
-                        (gyro[dist] - bias[dist], accel[dist], worlds[dist]), mask, theta, th.lowpass_hz)
+        sides = ((gyro[prox] - bias[prox], accel[prox], worlds[prox]),
+                 (gyro[dist] - bias[dist], accel[dist], worlds[dist]))
+        tie = joint_tie(t, *sides, mask, theta, th.lowpass_hz)
+        if theta is not None:
+            tie = _slide_or_rigid(tie, joint_tie(t, *sides, mask, None, th.lowpass_hz), th)
         joint = "knee" if prox.startswith("thigh") else "ankle"
-        if tie is None or not np.isfinite(tie.spread_deg) or tie.spread_deg > th.max_spread_deg:
+        if not _usable(tie, th):
             quality[dist][f"walking_{joint}_tie"] = "not used: too little walking or too scattered"
             continue
         ref_p, ref_d = worlds[prox][reference_index], worlds[dist][reference_index]

@@ -110,7 +110,7 @@ def _procrustes_z(f_p, f_d, wts):
 
 
 def joint_tie(t, proximal, distal, mask, flexion=None, lowpass_hz: float = 5.0, chunk_s: float = 2.0,
-              min_run_s: float = 0.5, iterations: int = 3) -> JointTie | None:
+              min_run_s: float = 0.5, iterations: int = 3, min_chunk_s: float = 1.0) -> JointTie | None:
     """Fit the relative heading of two sensors' filter worlds across the joint between them.
 
     Model, per sample: ``R_p (a_p + K_p r_p) = Rz(Δφ) R_d (a_d + K_d r_d)`` (both sides
@@ -129,8 +129,10 @@ def joint_tie(t, proximal, distal, mask, flexion=None, lowpass_hz: float = 5.0, 
         Samples to use (walking, both sensors valid and not clipped).
     flexion : ndarray, shape (N,), optional
         Joint flexion, rad, for a proximal sensor that slides with it (the thigh).
-    lowpass_hz, chunk_s, min_run_s, iterations
-        Low-pass cut-off (Hz), jackknife chunk (s), shortest run used (s), rounds of Huber weights.
+    lowpass_hz, chunk_s, min_run_s, iterations, min_chunk_s
+        Low-pass cut-off (Hz), jackknife chunk (s), shortest run used (s), rounds of Huber weights,
+        shortest jackknife chunk (s): with fewer than 5 chunks of ``chunk_s`` the chunks shrink
+        to give 5, down to this.
 
     Returns
     -------
@@ -169,7 +171,10 @@ def joint_tie(t, proximal, distal, mask, flexion=None, lowpass_hz: float = 5.0, 
         wts = np.where(e <= scale, 1.0, scale / np.maximum(e, 1e-12))
     x, res = _solve_positions(a_p, b_p, a_d, b_d, phi, wts, extra)
     f_p, f_d = _centre_forces(a_p, b_p, a_d, b_d, x, extra)
-    spread = _jackknife_deg(f_p, f_d, wts, phi, max(1, int(round(chunk_s / dt))))
+    # Chunks of chunk_s, shorter for a short recording (at least 5) but never under a stride's
+    # ~1 s, whose samples share one error and are not independent.
+    chunk = int(round(max(min_chunk_s, min(chunk_s, n * dt / 5.0)) / dt))
+    spread = _jackknife_deg(f_p, f_d, wts, phi, max(1, chunk))
     resid = float(np.sqrt(np.sum(wts[:, None] * res ** 2) / max(1.0, np.sum(wts))))
     return JointTie(float(np.angle(np.exp(1j * phi))), x[:3], x[3:6], resid, spread, int(n))
 

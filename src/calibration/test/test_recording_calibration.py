@@ -11,6 +11,7 @@ from calibration.recording_calibration import (METHOD_FULL, METHOD_STANDING_WALK
                                                calibrate_recording)
 from marcha_common.contract import SEGMENTS
 from marcha_common.rotations import inclination_heading_error_deg
+from imu_driver.simulation.realism import GaitRealism
 from imu_driver.simulation import draw_subject, simulate_session
 
 # Bounds from benchmarks/accuracy_suite.py --protocol standing_walking (simulated subjects the
@@ -94,6 +95,23 @@ def test_a_few_strides_with_a_turn_in_the_middle():
     cal = _calibrated(session)
     for seg, (_, head) in _heading_errors(cal, session).items():
         assert head < _bound(seg) + 1.0, (seg, head)
+
+
+def test_a_few_strides_with_gait_realism_still_join_each_leg_at_the_knee():
+    """A short walk (4 m, a turn, 10 s) leaves the knee flexion, known within whole strides only,
+    too few samples for the thigh sensor's slide with it: the knee tie falls back to the rigid
+    thigh and still joins the leg (without it this subject's left shank and foot are 6-7° off)."""
+    import dataclasses
+    subject = draw_subject(6)
+    subject = dataclasses.replace(subject, gait=dataclasses.replace(subject.gait, walkway_m=4.0))
+    session = simulate_session(subject, rate_hz=100.0, segments=SEGMENTS, walk_s=10.0, seed=6,
+                               protocol="standing_walking", realism=GaitRealism.typical())
+    cal = _calibrated(session)
+    for side in ("r", "l"):
+        assert "walking_knee_tie_relative_heading_deg" in cal.quality[f"shank_{side}"], cal.quality[f"shank_{side}"]
+    for seg, (_, head) in _heading_errors(cal, session).items():
+        if seg != "pelvis":
+            assert head < 5.0, (seg, head)
 
 
 def test_thesis_protocol_uses_the_abduction_and_the_walking_after_it():
