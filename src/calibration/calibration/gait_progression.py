@@ -83,13 +83,14 @@ def progression_heading(t, gyro, accel, bias, q_g_sensor, walking: WalkingData, 
     to_g = (q_g_sensor * r.inv()).as_matrix()          # integration frame -> G, per sample
     v_g = np.einsum("nij,nj->ni", to_g, v_w)
     tau = t[sl] - t[sl][0]
-    heading, drift = drift_free_direction(v_g[fit], to_g[fit], tau[fit])
+    prior = (th.progression_drift_sd_m_s2, th.progression_sway_sd_m_s, th.progression_sway_correlation_s)
+    heading, drift = drift_free_direction(v_g[fit], to_g[fit], tau[fit], drift_prior=prior)
     speed = np.abs(v_g[fit, :2] @ np.array([np.cos(heading), np.sin(heading)]))
     mean_speed = float(np.mean(speed))
     if mean_speed < th.min_progression_speed_m_s:
         raise CalibrationError(f"segment {seg}: too slow to tell the walking direction ({mean_speed:.2f} m/s): "
                                f"walk straight at a normal pace after standing", redo=["walking"])
-    sd, used = _jackknife_sd_deg(t, strides, k1 - 1, stop, fit, v_g, to_g, tau, heading)
+    sd, used = _jackknife_sd_deg(t, strides, k1 - 1, stop, fit, v_g, to_g, tau, heading, prior)
     unc = float(np.hypot(sd, th.heading_floor_deg))
     metrics = {"progression_s": float(t[stop - 1] - t[start]), "progression_straight_s": straight_s,
                "progression_speed_m_s": mean_speed, "progression_drift_m_s2": float(np.linalg.norm(drift)),
@@ -97,7 +98,7 @@ def progression_heading(t, gyro, accel, bias, q_g_sensor, walking: WalkingData, 
     return float(np.angle(np.exp(1j * heading))), unc, metrics
 
 
-def _jackknife_sd_deg(t, strides, lo, stop, fit, v_g, to_g, tau, heading) -> tuple:
+def _jackknife_sd_deg(t, strides, lo, stop, fit, v_g, to_g, tau, heading, prior=None) -> tuple:
     """Jackknife SD (deg) of :func:`progression_heading`'s fit over strides (or seconds), and how many fits.
 
     The fit is done again without each stride in turn (strides within ``[lo, stop)``; with
@@ -114,13 +115,14 @@ def _jackknife_sd_deg(t, strides, lo, stop, fit, v_g, to_g, tau, heading) -> tup
         keep[i:j] = False
         if np.count_nonzero(keep) < 0.5 * np.count_nonzero(fit):
             continue
-        loo.append(drift_free_direction(v_g[keep], to_g[keep], tau[keep], centre=heading, search_deg=10.0)[0])
+        loo.append(drift_free_direction(v_g[keep], to_g[keep], tau[keep], centre=heading, search_deg=10.0,
+                                        drift_prior=prior)[0])
     d = np.angle(np.exp(1j * (np.asarray(loo) - heading)))
     sd = float(np.degrees(np.sqrt(np.mean(d ** 2)) * np.sqrt(max(1, d.size - 1)))) if d.size else 0.0
     return sd, len(loo)
 
 
-def drift_free_direction(v_g, to_g, tau, centre=None, search_deg: float = 30.0) -> tuple:
+def drift_free_direction(v_g, to_g, tau, centre=None, search_deg: float = 30.0, drift_prior=None) -> tuple:
     """Find the forward direction of velocities that carry a linear drift.
 
     Model: ``v_g(τ) = V(τ)·f + to_g(τ)·b·τ``: a forward speed ``V`` ≥ 0 of any profile along
@@ -143,6 +145,12 @@ def drift_free_direction(v_g, to_g, tau, centre=None, search_deg: float = 30.0) 
         (drift ignored).
     search_deg : float, optional
         Half-width of the search, degrees.
+    drift_prior : tuple of float, optional
+        ``(drift_sd_m_s2, velocity_sd_m_s, correlation_s)``: a zero-mean prior on ``b`` (what a
+        tilt error of a few tenths of a degree or an accelerometer's residual offset gives)
+        against the misfit of the gait's own lateral sway, correlated over ``correlation_s``.
+        Without it the drift is free, and a walk that curves lets it trade against the
+        heading. None: free.
 
     Returns
     -------
@@ -153,12 +161,21 @@ def drift_free_direction(v_g, to_g, tau, centre=None, search_deg: float = 30.0) 
     """
     c = float(np.angle(np.sum(v_g[:, 0] + 1j * v_g[:, 1]))) if centre is None else float(centre)
 
+    lam = 0.0
+    if drift_prior is not None:
+        drift_sd, velocity_sd, correlation_s = drift_prior
+        dt = float(np.median(np.diff(tau))) if tau.size > 1 else 1.0
+        lam = velocity_sd ** 2 * max(1.0, correlation_s / dt) / drift_sd ** 2
+
     def residual(h):
         n = np.array([-np.sin(h), np.cos(h), 0.0])
         y = v_g @ n
         x = np.einsum("nij,i->nj", to_g, n) * tau[:, None]
-        b, *_ = np.linalg.lstsq(x, y, rcond=None)
-        return float(np.sum((y - x @ b) ** 2)), b
+        if lam > 0.0:
+            b = np.linalg.solve(x.T @ x + lam * np.eye(3), x.T @ y)
+        else:
+            b, *_ = np.linalg.lstsq(x, y, rcond=None)
+        return float(np.sum((y - x @ b) ** 2) + lam * float(b @ b)), b
 
     grid = c + np.radians(np.arange(-search_deg, search_deg + 0.25, 0.5))
     cost = np.array([residual(h)[0] for h in grid])

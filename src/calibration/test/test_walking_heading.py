@@ -162,6 +162,41 @@ def test_pelvis_turning_soon_after_standing_is_calibrated_from_the_walk_around_t
         calibrate_recording(session.t, session.gyro, session.accel, SEGMENTS, gait=strict)
 
 
+def test_the_pelvis_drift_prior_keeps_a_curving_walk_from_turning_the_heading():
+    """Subjects who walk curving, meandering paths (exact signals: no sensor error, so no true
+    drift). A free drift trades against the heading as the path bends; the prior on it, the
+    size a tilt error of half a degree gives, keeps the pelvis's heading."""
+    curved = GaitRealism.parse("curved_walking")
+    free = GaitThresholds(progression_drift_sd_m_s2=1e6)
+    errors = {"prior": [], "free": []}
+    for seed in range(1000, 1008):
+        session = simulate_session(draw_subject(seed), rate_hz=RATE_HZ, segments=SEGMENTS, walk_s=20.0,
+                                   seed=seed, protocol="standing_walking", realism=curved)
+        for name, gait in (("prior", GaitThresholds()), ("free", free)):   # the walking is found from the legs
+            cal = calibrate_recording(session.t, session.gyro, session.accel, SEGMENTS, gait=gait)
+            errors[name].append(inclination_heading_error_deg(cal.segment_from_sensor["pelvis"],
+                                                              session.mounting["pelvis"])[1])
+    prior, free_err = np.asarray(errors["prior"]), np.asarray(errors["free"])
+    assert np.median(prior) < 2.0 and np.max(prior) < 0.6 * np.max(free_err), (prior.round(2), free_err.round(2))
+
+
+def test_the_drift_prior_costs_little_when_the_drift_is_real():
+    """A drift of the size the prior allows (0.1 m/s²) is still mostly found: the heading stays
+    within 1° (without the prior, within 0.3°: the analytic case above)."""
+    tau = np.arange(0.0, 8.0, 1.0 / RATE_HZ)
+    h = np.radians(25.0)
+    f = np.array([np.cos(h), np.sin(h), 0.0])
+    speed = 1.2 * (1.0 - np.exp(-tau / 0.6)) + 0.08 * np.sin(2 * np.pi * tau / 0.55)
+    yaw = np.radians(5.0) * np.sin(2 * np.pi * tau / 1.1) + np.radians(2.0) * tau
+    to_g = Rotation.from_euler("z", -yaw[:, None]).as_matrix()
+    th = GaitThresholds()
+    prior = (th.progression_drift_sd_m_s2, th.progression_sway_sd_m_s, th.progression_sway_correlation_s)
+    for b in (np.array([0.05, -0.08, 0.01]), np.array([-0.1, 0.0, 0.02])):
+        v_g = speed[:, None] * f + np.einsum("nij,j->ni", to_g, b) * tau[:, None]
+        est, _ = drift_free_direction(v_g, to_g, tau, drift_prior=prior)
+        assert abs(np.degrees(np.angle(np.exp(1j * (est - h))))) < 1.0, b
+
+
 @pytest.mark.parametrize("segments", [("pelvis", "thigh_r", "shank_r"), ("pelvis", "shank_r", "foot_r")])
 def test_one_leg_walking_is_not_taken_for_its_abduction(segments):
     """With only one leg worn (no other leg to show a stance), 20 s of walking that ends the
