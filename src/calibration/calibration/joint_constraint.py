@@ -237,7 +237,8 @@ def fuse_leg_headings(chain, heads, unc_deg, ties) -> tuple:
     heads : dict of str to float
         Fused headings, rad, in (-π, π].
     unc_deg : dict of str to float
-        Their 1 σ from the fit's covariance, degrees.
+        Their 1 σ from the fit's covariance, degrees, scaled up by the fit's reduced χ² where
+        the estimates disagree beyond their own σ.
     """
     names = list(chain)
     ref = heads[names[0]]
@@ -262,5 +263,12 @@ def fuse_leg_headings(chain, heads, unc_deg, ties) -> tuple:
     h_m, y, s = np.asarray(rows), np.asarray(ys), np.asarray(sig)
     sol, *_ = np.linalg.lstsq(h_m / s[:, None], y / s, rcond=None)
     cov = np.linalg.inv((h_m / s[:, None]).T @ (h_m / s[:, None]))
+    # Estimates that disagree by more than their σ allow carry biases their spread over
+    # strides does not show: the covariance is scaled by the fit's reduced χ² (the Birge
+    # ratio), never shrunk.
+    dof = len(y) - len(names)
+    chi2 = float(np.sum(((h_m @ sol - y) / s) ** 2))
+    if dof > 0:
+        cov = cov * max(1.0, chi2 / dof)
     out = {n: float(np.angle(np.exp(1j * (ref + v)))) for n, v in zip(names, sol)}
     return out, {n: float(np.degrees(np.sqrt(cov[k, k]))) for k, n in enumerate(names)}

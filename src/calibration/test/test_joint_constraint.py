@@ -105,6 +105,13 @@ def test_fuse_leg_headings_is_the_weighted_mean_through_exact_ties():
         err = np.degrees(np.angle(np.exp(1j * (fused[s] - true[s]))))
         assert abs(err - expect) < 0.01, (s, err)
         assert fused_unc[s] < min(unc.values())
+    # They disagree beyond their σ (χ² = 4 on 2 degrees of freedom): the fit's σ,
+    # (1/4 + 1/4 + 1/16)^-1/2 = 4/3°, is scaled by √2; estimates that agree keep it.
+    for s in true:
+        assert abs(fused_unc[s] - 4.0 / 3.0 * np.sqrt(2.0)) < 0.01, (s, fused_unc[s])
+    agree = {s: true[s] + np.radians(0.1 * e) for s, e in own_err.items()}
+    _, agree_unc = fuse_leg_headings(["thigh_r", "shank_r", "foot_r"], agree, unc, ties)
+    assert all(abs(u - 4.0 / 3.0) < 0.01 for u in agree_unc.values()), agree_unc
     # a tie that is missing leaves that segment to its own estimate
     only_knee = {("thigh_r", "shank_r"): ties[("thigh_r", "shank_r")]}
     fused, _ = fuse_leg_headings(["thigh_r", "shank_r"], own, unc, only_knee)
