@@ -338,6 +338,15 @@ def print_headings(results: list, segments) -> dict:
     allv = [v for r in results for v in r.get("heading_error_deg", {}).values()]
     if allv:
         print(f"{'all':10s} {np.median(allv):7.2f} {np.max(allv):7.2f}")
+    # Whether the stated σ is honest: the share of leg segments within 1, 2 and 3 of it
+    # (a normal error: 0.68, 0.95, 0.997).
+    pairs = [(r["heading_error_deg"][s], r["uncertainty_deg"][s]) for r in results
+             for s in r.get("heading_error_deg", {}) if s != "pelvis" and s in r.get("uncertainty_deg", {})]
+    if pairs:
+        e, u = np.asarray(pairs).T
+        shares = [float(np.mean(e <= k * u)) for k in (1, 2, 3)]
+        out["coverage_1_2_3_sigma"] = shares
+        print("leg segments within 1, 2, 3 stated σ: " + " / ".join(f"{v:.2f}" for v in shares))
     return out
 
 
