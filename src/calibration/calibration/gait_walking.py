@@ -42,6 +42,7 @@ class GaitThresholds:
     progression_drift_sd_m_s2: float = 0.1    # prior on the velocity's drift: 0.5° of tilt is 0.09 m/s²
     progression_sway_sd_m_s: float = 0.1      # the pelvis's lateral sway in gait, across the walking direction
     progression_sway_correlation_s: float = 0.5   # ... correlated over about a step
+    obliquity_floor_deg: float = 2.5     # pelvis's list axis: model error, tilt in phase with the list
     heading_floor_deg: float = 2.5       # model error: gait's coupled axial rotations tilt the walking axes
     thigh_max_flexion_deg: float = 35.0  # thigh's axis at extension: fitted over the stance flexion (< 35°)
     extension_min_range_deg: float = 10.0   # a stride's flexion range needed for the fit

@@ -31,6 +31,7 @@ from .gait_calibration import (AxisEstimate, GaitThresholds, axis_at_extension, 
                                foot_progression_heading, leg_heading, leg_signs, principal_horizontal_axis,
                                progression_heading, segment_axis, walking_data)
 from .gait_ties import TieThresholds, sensor_worlds, tie_leg
+from .pelvis_obliquity import combine_with_progression, obliquity_axis
 
 METHOD_FULL = "full"
 METHOD_STANDING_WALKING = "standing_walking"
@@ -360,8 +361,22 @@ def _pelvis(t, gyro, accel, g_frames, result, walking, strides, gait):
     leg_strides = max(strides.values(), key=len) if strides else []
     heading, unc, m = progression_heading(t, gyro["pelvis"], accel["pelvis"], result.gyro_bias["pelvis"],
                                           g_frames["pelvis"], walking, leg_strides, gait)
-    result.quality["pelvis"].update({f"walking_{k}": v for k, v in m.items()})
-    result.quality["pelvis"]["heading_from"] = "direction of progression"
+    q = result.quality["pelvis"]
+    q.update({f"walking_{k}": v for k, v in m.items()})
+    q["heading_from"] = "direction of progression"
+    axis = obliquity_axis(t, gyro["pelvis"], result.gyro_bias["pelvis"], g_frames["pelvis"], walking, leg_strides,
+                          gait)
+    if axis is not None:
+        q.update({"walking_progression_heading_deg": float(np.degrees(heading)),
+                  "walking_progression_uncertainty_deg": unc, "walking_obliquity_share": axis.share,
+                  "walking_obliquity_spread_deg": axis.spread_deg, "walking_obliquity_strides_used": axis.strides_used,
+                  "walking_obliquity_uncertainty_deg": axis.uncertainty_deg})
+        heading, unc, h_axis, used = combine_with_progression(heading, unc, axis)
+        q["walking_obliquity_heading_deg"] = float(np.degrees(h_axis))
+        if used:
+            q["heading_from"] = "direction of progression + pelvic list"
+        else:
+            q["walking_obliquity"] = "not used: disagrees with the direction of progression"
     result.uncertainty_deg["pelvis"] = unc
     result.method["pelvis"] = METHOD_STANDING_WALKING
     return heading

@@ -155,7 +155,8 @@ def test_pelvis_turning_soon_after_standing_is_calibrated_from_the_walk_around_t
     assert _errors(cal, session)["pelvis"] < 4.0
     q = cal.quality["pelvis"]
     assert q["walking_progression_straight_s"] >= GaitThresholds().min_progression_s
-    assert cal.uncertainty_deg["pelvis"] >= GaitThresholds().heading_floor_deg
+    own = q.get("walking_progression_uncertainty_deg", cal.uncertainty_deg["pelvis"])   # before the list joins it
+    assert own >= GaitThresholds().heading_floor_deg
     from calibration.anatomical import CalibrationError
     strict = GaitThresholds(min_progression_s=q["walking_progression_straight_s"] + 5.0)
     with pytest.raises(CalibrationError, match=r"segment pelvis: only .* s of walking outside turns.*walk straight"):
