@@ -23,6 +23,7 @@ from validation import bag_state
 from validation.bag_metadata import (MCAP_MAGIC, SESSION_METADATA_NAME, STORAGE_ID, BagError, TopicInfo,
                                      read_metadata)
 from validation.bag_payloads import PayloadBlock, rows_view
+from validation.mcap_scan import decompress
 
 # --- reader ------------------------------------------------------------------------------------
 
@@ -265,14 +266,9 @@ class BagReader:
         pos += 4 + n
         rlen = struct.unpack_from("<Q", rec, pos)[0]
         body = rec[pos + 8:pos + 8 + rlen]
-        if comp == "zstd":
-            import zstandard
-            body = zstandard.ZstdDecompressor().decompress(body, max_output_size=usize)
-        elif comp == "lz4":
-            import lz4.frame
-            body = lz4.frame.decompress(body)
-        elif comp:
+        if comp not in ("", "zstd", "lz4"):
             raise BagError(f, f"unsupported chunk compression {comp!r}")
+        body = decompress(comp.encode(), body, usize)
         if len(body) != usize:
             raise BagError(f, f"chunk at offset {ci.chunk_start_offset} decompresses to {len(body)} bytes, "
                               f"not {usize}")
