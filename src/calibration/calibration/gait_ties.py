@@ -30,7 +30,7 @@ class TieThresholds:
     max_spread_deg: float = 10.0       # a tie whose jackknife spread is larger is not used
 
 
-def sensor_worlds(t, gyro, accel, segments, reference_index: int) -> dict:
+def sensor_worlds(t, gyro, accel, segments) -> dict:
     """Track each sensor's orientation in its own filter world.
 
     Parameters
@@ -40,14 +40,11 @@ def sensor_worlds(t, gyro, accel, segments, reference_index: int) -> dict:
     gyro, accel : dict of str to ndarray, shape (N, 3)
         Sensor-frame rad/s and m/s² (NaN where missing).
     segments : sequence of str
-    reference_index : int
-        The standing instant.
 
     Returns
     -------
-    dict of str to (ndarray (N, 3, 3), float)
-        Segment → (``R_world_sensor`` per sample, NaN where the filter has none; the filter's
-        orientation at ``reference_index`` as a rotation, for the standing yaw).
+    dict of str to ndarray, shape (N, 3, 3)
+        Segment → ``R_world_sensor`` per sample, NaN where the filter has none.
     """
     from ekf_fusion.filter import run_filter_batch
     out = {}

@@ -4,10 +4,10 @@ Plain numpy/scipy, no ROS; inputs as :mod:`calibration.gait_progression`. In wal
 pelvis drops on the swing side once a stride: a rotation about its antero-posterior axis
 at the stride frequency (pelvic obliquity, ±3-5°; Perry & Burnfield). Its anterior tilt
 moves at twice the stride frequency, its axial rotation about the vertical. The
-sensor's rate in its gravity-aligned standing frame ``G``, band-passed about the stride
-frequency (its first harmonic over each stride), therefore turns about the pelvis's forward
-axis: the principal axis of its horizontal part is that axis, modulo π (the direction of
-progression tells the sign).
+sensor's rate in its gravity-aligned standing frame ``G``, at the stride frequency (its
+first harmonic over each stride), therefore turns about the pelvis's forward axis: the
+principal axis of its horizontal part is that axis, modulo π (the direction of progression
+tells the sign).
 
 What the data show of the axis's error: its spread over strides, and the share of the
 harmonic's horizontal power along it (power across it, noise or tilt out of phase with the list,
@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .gait_walking import GaitThresholds, WalkingData, _axial_diff, _axial_mean
+from .heading_geometry import _weighted_heading
 
 __all__ = ["ObliquityAxis", "obliquity_axis", "combine_with_progression"]
 
@@ -35,7 +36,7 @@ class ObliquityAxis:
     """The pelvis's antero-posterior axis from its list, in ``G``."""
 
     psi: float                 # rad, heading of the unsigned axis in G
-    share: float               # share of the band's horizontal power along it
+    share: float               # share of the harmonic's horizontal power along it
     spread_deg: float          # circular SD of the per-stride axes
     strides_used: int
     model_error_deg: float     # SD of the bias the power across the axis could cause
@@ -144,5 +145,5 @@ def combine_with_progression(progression_heading: float, progression_unc_deg: fl
     if chi2 > gate ** 2:
         return float(progression_heading), float(progression_unc_deg), h_axis, False
     w_p, w_a = progression_unc_deg ** -2, axis.uncertainty_deg ** -2
-    heading = float(np.angle(np.exp(1j * (progression_heading + w_a * d / (w_p + w_a)))))
+    heading = _weighted_heading([progression_heading, h_axis], [w_p, w_a])
     return heading, float((w_p + w_a) ** -0.5 * np.sqrt(max(1.0, chi2))), h_axis, True

@@ -323,7 +323,7 @@ def _tie_legs(t, gyro, accel, segments, g_frames, result, walking, ref, flexion,
     stop = min(t.size, int(np.argmax(usable)) + int(round((TieThresholds().max_walking_s + 1.0) / dt)))
     members = [s for segs in legs.values() for s in segs]
     t_c, gyro_c, accel_c = t[:stop], {s: gyro[s][:stop] for s in members}, {s: accel[s][:stop] for s in members}
-    worlds = sensor_worlds(t_c, gyro_c, accel_c, members, ref)
+    worlds = sensor_worlds(t_c, gyro_c, accel_c, members)
     bad = {s: an._bad_samples(gyro_c[s], accel_c[s], th) for s in members}
     for side, segs in legs.items():
         heads = {s: headings[s] for s in segs}
