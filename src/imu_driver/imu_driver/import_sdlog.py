@@ -307,6 +307,11 @@ def _rates(logs, durations, rate) -> dict:
         if seg in durations and not 0.0 < rates[seg] <= MAX_RATE_HZ:
             raise SdLogError(f"--duration {seg}={durations[seg]:g}: {log.n_samples} samples in it is "
                              f"{rates[seg]:g} Hz, outside (0, {MAX_RATE_HZ:g}] Hz")
+        # A rate so low that the log would last beyond a day gives stamps past int64 ns: refused,
+        # not written as a few samples.
+        if log.n_samples / rates[seg] > MAX_DURATION_S:
+            raise SdLogError(f"--rate {rates[seg]:g}: {seg}'s {log.n_samples} samples would last "
+                             f"{log.n_samples / rates[seg]:g} s, longer than a day ({MAX_DURATION_S:g} s)")
         print(f"{seg}: rate {rates[seg]:.3f} Hz ({'from --duration' if seg in durations else 'stated'})")
     return rates
 

@@ -51,6 +51,7 @@ BAD_ARGUMENTS = [
     (["--start-time", "nan"], "finite"), (["--max-lag", "nan"], "finite"), (["--start-time", "1e30"], "outside"),
     (["--align", "auto", "--align-window", "1e9"], "outside"), (["--rate", "1e12"], "outside"),
     (["--rate", "0"], "outside"), (["--rate=-inf"], "finite"), (["--duration", "pelvis=0.001"], "Hz"),
+    (["--rate", "4.392633447393323e-292"], "longer than a day"),
     (["--board", "pelvis={log}"], "given twice"), (["--duration", "arm=3"], "unknown segment"),
     (["--offset", "thigh_r=1"], "has no --board"), (["--reference", "foot_r"], "has no --board"),
     (["--duration", "pelvis"], "KEY=VALUE"), (["--align", "sideways"], "invalid choice"),
