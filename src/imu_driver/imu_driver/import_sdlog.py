@@ -191,20 +191,24 @@ def write_bag(out_dir, logs: dict, rates: dict, offsets: dict, start_time_s: flo
     typestore = get_typestore(Stores.ROS2_JAZZY)
     counts = {seg: 0 for seg in logs}
     var_a, var_g = variances if variances is not None else default_variances()
+    events = []
+    base_ns = int(round(start_time_s * 1e9))     # integer ns: slot k is exactly k periods on
+    for seg, log in logs.items():
+        rel = np.rint((np.arange(log.n_samples) / rates[seg] - offsets.get(seg, 0.0)) * 1e9).astype(np.int64)
+        stamps = base_ns + rel[np.flatnonzero(log.valid)]
+        if stamps.size and stamps.min() < 0:
+            # A stamp before the epoch cannot be written: refused, never dropped.
+            raise SdLogError(f"{seg}: {int(np.count_nonzero(stamps < 0))} samples would be stamped before "
+                             f"1970 (start time {start_time_s:g} s, offset {offsets.get(seg, 0.0):g} s): "
+                             f"give a later --start-time")
+        events.extend((int(st), seg, int(i)) for st, i in zip(stamps, np.flatnonzero(log.valid)))
+    events.sort()
     with bag_being_written(out_dir) as tmp, \
             Writer(tmp, version=contract.ROSBAG2_VERSION, storage_plugin=StoragePlugin.MCAP) as writer:
         conns = {seg: writer.add_connection(f"/{seg}/{contract.TOPIC_IMU_RAW}", "sensor_msgs/msg/Imu",
                                             typestore=typestore) for seg in logs}
         frames = {seg: contract.imu_frame(seg) for seg in logs}
-        events = []
-        base_ns = int(round(start_time_s * 1e9))     # integer ns: slot k is exactly k periods on
-        for seg, log in logs.items():
-            rel = np.rint((np.arange(log.n_samples) / rates[seg] - offsets.get(seg, 0.0)) * 1e9).astype(np.int64)
-            events.extend((base_ns + int(rel[i]), seg, i) for i in np.flatnonzero(log.valid))
-        events.sort()
         for stamp_ns, seg, i in events:
-            if stamp_ns < 0:
-                continue
             log = logs[seg]
             writer.write(conns[seg], stamp_ns, _imu_cdr(stamp_ns, frames[seg], log.accel[i], log.gyro[i],
                                                         var_a, var_g))

@@ -52,6 +52,7 @@ BAD_ARGUMENTS = [
     (["--align", "auto", "--align-window", "1e9"], "outside"), (["--rate", "1e12"], "outside"),
     (["--rate", "0"], "outside"), (["--rate=-inf"], "finite"), (["--duration", "pelvis=0.001"], "Hz"),
     (["--rate", "4.392633447393323e-292"], "longer than a day"),
+    (["--offset", "pelvis=5", "--start-time", "0"], "before 1970"),
     (["--board", "pelvis={log}"], "given twice"), (["--duration", "arm=3"], "unknown segment"),
     (["--offset", "thigh_r=1"], "has no --board"), (["--reference", "foot_r"], "has no --board"),
     (["--duration", "pelvis"], "KEY=VALUE"), (["--align", "sideways"], "invalid choice"),
