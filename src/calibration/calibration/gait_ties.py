@@ -15,9 +15,11 @@ import numpy as np
 
 from marcha_common.rotations import rotation_from_wxyz
 
+from .gait_progression import foot_stances
 from .joint_constraint import fuse_leg_headings, joint_tie, standing_relative_heading
+from .stride_link import foot_heading_from_strides
 
-__all__ = ["TieThresholds", "sensor_worlds", "tie_leg"]
+__all__ = ["TieThresholds", "sensor_worlds", "tie_leg", "foot_stride_link"]
 
 
 @dataclass(frozen=True)
@@ -28,6 +30,8 @@ class TieThresholds:
     max_walking_s: float = 30.0        # walking used, from its start (each filter's heading drifts)
     heading_floor_deg: float = 1.0     # a tie's model error: tilt errors, soft tissue, a moving joint centre
     max_spread_deg: float = 10.0       # a tie whose jackknife spread is larger is not used
+    own_common_sd_deg: float = 3.0     # the leg's mean axial rotation in gait against standing, shared by
+                                       # its own walking estimates (hip and tibial rotation, toe-out)
 
 
 def sensor_worlds(t, gyro, accel, segments) -> dict:
@@ -84,8 +88,8 @@ def _slide_or_rigid(slide, rigid, th: TieThresholds):
 
 
 def tie_leg(side, segs, t, gyro, accel, bias, g_frames, worlds, reference_index, usable, bad, flexion,
-            heads, unc, quality, th: TieThresholds = TieThresholds()) -> tuple:
-    """Fuse one leg's own walking headings with its knee and ankle ties.
+            heads, unc, quality, th: TieThresholds = TieThresholds(), links=None) -> tuple:
+    """Fuse one leg's own walking headings with its knee and ankle ties and its foot's stride link.
 
     Parameters
     ----------
@@ -110,11 +114,15 @@ def tie_leg(side, segs, t, gyro, accel, bias, g_frames, worlds, reference_index,
     quality : dict
         Per-segment quality dicts; the ties' figures are added.
     th : TieThresholds, optional
+    links : dict of str to (float, float), optional
+        Further headings of the leg's segments (rad; 1 σ, deg): the foot's stride link
+        (:func:`foot_stride_link`).
 
     Returns
     -------
     heads, unc : dict
-        The leg's fused headings (rad) and uncertainties (deg); unchanged without a usable tie.
+        The leg's fused headings (rad) and uncertainties (deg); unchanged without a usable tie
+        or link.
     """
     chain = [s for s in (f"thigh_{side}", f"shank_{side}", f"foot_{side}") if s in segs]
     dt = float(np.median(np.diff(t)))
@@ -147,14 +155,44 @@ def tie_leg(side, segs, t, gyro, accel, bias, g_frames, worlds, reference_index,
                               f"walking_{joint}_tie_residual_m_s2": tie.residual_m_s2,
                               f"walking_{joint}_centre_from_{prox}_m": [float(v) for v in tie.r_proximal],
                               f"walking_{joint}_centre_from_{dist}_m": [float(v) for v in tie.r_distal]})
-    if not ties:
+    links = {s: v for s, v in (links or {}).items() if s in chain}
+    if not ties and not links:
         return heads, unc
-    members = sorted({s for pair in ties for s in pair}, key=chain.index)
+    members = sorted({s for pair in ties for s in pair} | set(links), key=chain.index)
     fused, fused_unc = fuse_leg_headings(members, {s: heads[s] for s in members}, {s: unc[s] for s in members},
-                                         ties)
+                                         ties, links, th.own_common_sd_deg)
     for s in members:
         quality[s]["walking_own_heading_deg"] = float(np.degrees(heads[s]))
-        quality[s]["heading_from"] = f"{quality[s].get('heading_from', 'walking axis')} + joint ties"
+        parts = [quality[s].get("heading_from", "walking axis")]
+        if ties:
+            parts.append("joint ties")
+        if links:
+            parts.append("the foot's strides against the pelvis")
+        quality[s]["heading_from"] = " + ".join(parts)
     heads.update(fused)
     unc.update(fused_unc)
     return heads, unc
+
+
+def foot_stride_link(side, segs, t, gyro, accel, bias, g_frames, worlds, reference_index, usable, turn,
+                     quality) -> dict:
+    """The foot's standing heading from its strides against the pelvis's turn, as ``{foot: (rad, deg)}``.
+
+    Arguments as :func:`tie_leg`; ``turn`` (N,) bool marks the turns. Empty without a foot, the
+    pelvis's filter or enough strides (the reason goes into the foot's ``quality``).
+    """
+    foot = f"foot_{side}"
+    if foot not in segs or "pelvis" not in worlds or "pelvis" not in g_frames:
+        return {}
+    stances = foot_stances(t, gyro[foot], accel[foot], bias[foot], usable)
+    link = foot_heading_from_strides(t, accel[foot], worlds[foot], worlds["pelvis"], g_frames[foot],
+                                     g_frames["pelvis"], reference_index, stances, usable, turn)
+    if link is None:
+        quality[foot]["walking_stride_link"] = "not used: too few strides"
+        return {}
+    quality[foot].update({"walking_stride_link_heading_deg": float(np.degrees(link.heading)),
+                          "walking_stride_link_uncertainty_deg": link.uncertainty_deg,
+                          "walking_stride_link_strides_used": link.strides_used,
+                          "walking_stride_link_strides_before_turn": link.strides_before_turn,
+                          "walking_stride_link_spread_deg": link.spread_deg})
+    return {foot: (link.heading, link.uncertainty_deg)}

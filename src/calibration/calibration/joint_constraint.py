@@ -212,14 +212,15 @@ def standing_relative_heading(tie: JointTie, world_yaw_of_g_proximal: float, wor
     return float(np.angle(np.exp(1j * d)))
 
 
-def fuse_leg_headings(chain, heads, unc_deg, ties) -> tuple:
+def fuse_leg_headings(chain, heads, unc_deg, ties, links=None, common_sd_deg: float = 0.0) -> tuple:
     """Combine one leg's own walking headings with the joint ties by weighted least squares.
 
     Unknowns: the headings of the segments in ``chain`` (proximal to distal). Measurements:
-    each segment's own heading (σ its stated uncertainty) and, per tie, the difference of two
-    neighbours' headings (σ the tie's). Each own estimate carries its own physiological bias
-    (hip rotation in gait for the thigh, knee and ankle couplings for shank and foot); the
-    ties are not biased by them, so the leg's common heading is their weighted mean.
+    each segment's own heading (σ its stated uncertainty), per tie the difference of two
+    neighbours' headings (σ the tie's), and any further heading of a segment measured
+    another way (``links``). Each own estimate carries its own physiological bias (hip
+    rotation in gait for the thigh, knee and ankle couplings for shank and foot); the ties
+    are not biased by them, so the leg's common heading is their weighted mean.
 
     Parameters
     ----------
@@ -231,6 +232,10 @@ def fuse_leg_headings(chain, heads, unc_deg, ties) -> tuple:
         Their 1-σ uncertainties, degrees.
     ties : dict of (str, str) to (float, float)
         ``(proximal, distal)`` → (distal minus proximal heading, rad; its 1 σ, degrees).
+    links : dict of str to (float, float), optional
+        Segment → (a further heading of it, rad; its 1 σ, degrees).
+    common_sd_deg : float, optional
+        1 σ (degrees) of an error common to all the own estimates (on top of their own σ).
 
     Returns
     -------
@@ -260,14 +265,28 @@ def fuse_leg_headings(chain, heads, unc_deg, ties) -> tuple:
         diff = own[names.index(d)] - own[names.index(p)]
         ys.append(diff + float(np.angle(np.exp(1j * (rel - diff)))))
         sig.append(np.radians(sd))
+    for s_name, (h_link, sd) in (links or {}).items():
+        h = np.zeros(len(names))
+        k = names.index(s_name)
+        h[k] = 1.0
+        rows.append(h)
+        ys.append(own[k] + float(np.angle(np.exp(1j * (h_link - ref - own[k])))))
+        sig.append(np.radians(sd))
     h_m, y, s = np.asarray(rows), np.asarray(ys), np.asarray(sig)
-    sol, *_ = np.linalg.lstsq(h_m / s[:, None], y / s, rcond=None)
-    cov = np.linalg.inv((h_m / s[:, None]).T @ (h_m / s[:, None]))
+    c = np.diag(s ** 2)
+    n_own = len(names)
+    # The own estimates share the leg's mean axial rotation in gait against standing: a
+    # common error, which does not average out over the leg's segments.
+    c[:n_own, :n_own] += np.radians(common_sd_deg) ** 2
+    white = np.linalg.inv(np.linalg.cholesky(c))
+    hw, yw = white @ h_m, white @ y
+    sol, *_ = np.linalg.lstsq(hw, yw, rcond=None)
+    cov = np.linalg.inv(hw.T @ hw)
     # Estimates that disagree by more than their σ allow carry biases their spread over
     # strides does not show: the covariance is scaled by the fit's reduced χ² (the Birge
     # ratio), never shrunk.
     dof = len(y) - len(names)
-    chi2 = float(np.sum(((h_m @ sol - y) / s) ** 2))
+    chi2 = float(np.sum((hw @ sol - yw) ** 2))
     if dof > 0:
         cov = cov * max(1.0, chi2 / dof)
     out = {n: float(np.angle(np.exp(1j * (ref + v)))) for n, v in zip(names, sol)}

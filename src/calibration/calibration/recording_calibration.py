@@ -30,7 +30,7 @@ from .anatomical import (PHASE_STATIC, AnatomicalCalibration, CalibrationError, 
 from .gait_calibration import (AxisEstimate, GaitThresholds, axis_at_extension, knee_flexion, find_strides,
                                foot_progression_heading, leg_heading, leg_signs, principal_horizontal_axis,
                                progression_heading, segment_axis, walking_data)
-from .gait_ties import TieThresholds, sensor_worlds, tie_leg
+from .gait_ties import TieThresholds, foot_stride_link, sensor_worlds, tie_leg
 from .pelvis_obliquity import combine_with_progression, obliquity_axis
 
 METHOD_FULL = "full"
@@ -280,18 +280,20 @@ def calibrate_without_protocol(t, gyro, accel, segments, th: CalibrationThreshol
                                f"{gait.min_strides} per leg, straight at first)", redo=[PHASE_WALKING])
     if walking is not None:
         _check_worn(segments, gyro_g, walking, dt)
+    ref = (s0 + s1 - 1) // 2
+    stop, worlds = _walking_worlds(t, gyro, accel, segments, walking)
+    links = _foot_links(t, gyro, accel, segments, g_frames, result, walking, ref, stop, worlds)
     strides, flexion = {}, {}
     for side in ("r", "l"):
         segs = [s for s in segments if side_of(s) == side]
         if not segs:
             continue
         h, unc, method, strides[side], flexion[side] = _leg(side, segs, t, gyro, accel, gyro_g, g_frames, result,
-                                                            walking, abductions, th, gait)
+                                                            walking, abductions, th, gait, links)
         headings.update(h)
         result.uncertainty_deg.update(unc)
         result.method.update(method)
-    ref = (s0 + s1 - 1) // 2
-    _tie_legs(t, gyro, accel, segments, g_frames, result, walking, ref, flexion, headings, th)
+    _tie_legs(t, gyro, accel, segments, g_frames, result, walking, ref, flexion, headings, th, stop, worlds, links)
     if "pelvis" in segments:
         headings["pelvis"] = _pelvis(t, gyro, accel, g_frames, result, walking, strides, gait)
     for seg in segments:
@@ -308,29 +310,53 @@ def calibrate_without_protocol(t, gyro, accel, segments, th: CalibrationThreshol
     return result
 
 
-def _tie_legs(t, gyro, accel, segments, g_frames, result, walking, ref, flexion, headings, th):
-    """Join each standing + walking leg across its knee and ankle (:func:`calibration.gait_ties.tie_leg`)."""
+def _walking_worlds(t, gyro, accel, segments, walking):
+    """Each leg sensor's and the pelvis's filter world, as far as the ties and links look: (stop, worlds)."""
     if walking is None:
-        return
-    legs = {side: [s for s in segments if side_of(s) == side and result.method.get(s) == METHOD_STANDING_WALKING]
-            for side in ("r", "l")}
-    legs = {side: segs for side, segs in legs.items() if len(segs) > 1}
-    if not legs:
-        return
+        return 0, {}
     usable = walking.mask & ~walking.turn
     # The filters run only as far as the ties look (a long recording is not tracked to its end).
     dt = float(np.median(np.diff(t)))
     stop = min(t.size, int(np.argmax(usable)) + int(round((TieThresholds().max_walking_s + 1.0) / dt)))
+    tracked = [s for s in segments if side_of(s) in ("r", "l") or s == "pelvis"]
+    return stop, sensor_worlds(t[:stop], {s: gyro[s][:stop] for s in tracked},
+                               {s: accel[s][:stop] for s in tracked}, tracked)
+
+
+def _foot_links(t, gyro, accel, segments, g_frames, result, walking, ref, stop, worlds):
+    """Each foot's standing heading from its strides against the pelvis (:func:`gait_ties.foot_stride_link`)."""
+    if walking is None or "pelvis" not in worlds:
+        return {}
+    usable, turn = (walking.mask & ~walking.turn)[:stop], walking.turn[:stop]
+    links = {}
+    for side in ("r", "l"):
+        segs = [s for s in segments if side_of(s) == side]
+        c = {s: gyro[s][:stop] for s in segs}, {s: accel[s][:stop] for s in segs}
+        links.update(foot_stride_link(side, segs, t[:stop], *c, result.gyro_bias, g_frames, worlds, ref, usable,
+                                      turn, result.quality))
+    return links
+
+
+def _tie_legs(t, gyro, accel, segments, g_frames, result, walking, ref, flexion, headings, th, stop, worlds, links):
+    """Join each standing + walking leg across its knee and ankle, and to the pelvis by its foot's strides."""
+    if walking is None:
+        return
+    legs = {side: [s for s in segments if side_of(s) == side and result.method.get(s) == METHOD_STANDING_WALKING]
+            for side in ("r", "l")}
+    legs = {side: segs for side, segs in legs.items() if len(segs) > 1 or f"foot_{side}" in links}
+    if not legs:
+        return
+    usable = walking.mask & ~walking.turn
     members = [s for segs in legs.values() for s in segs]
     t_c, gyro_c, accel_c = t[:stop], {s: gyro[s][:stop] for s in members}, {s: accel[s][:stop] for s in members}
-    worlds = sensor_worlds(t_c, gyro_c, accel_c, members)
     bad = {s: an._bad_samples(gyro_c[s], accel_c[s], th) for s in members}
     for side, segs in legs.items():
         heads = {s: headings[s] for s in segs}
         unc = {s: result.uncertainty_deg[s] for s in segs}
         knee = flexion.get(side)
         heads, unc = tie_leg(side, segs, t_c, gyro_c, accel_c, result.gyro_bias, g_frames, worlds, ref,
-                             usable[:stop], bad, None if knee is None else knee[:stop], heads, unc, result.quality)
+                             usable[:stop], bad, None if knee is None else knee[:stop], heads, unc, result.quality,
+                             links=links)
         headings.update(heads)
         result.uncertainty_deg.update(unc)
 
@@ -415,7 +441,7 @@ def _is_gait(t, gyro, bias, segments, a, b, min_strides: int = 4) -> bool:
     return False
 
 
-def _leg(side, segs, t, gyro, accel, gyro_g, g_frames, result, walking, abductions, th, gait):
+def _leg(side, segs, t, gyro, accel, gyro_g, g_frames, result, walking, abductions, th, gait, links):
     """Headings, uncertainties and methods of one leg's segments, and its strides."""
     abd = abductions.get(abduction_phase(side))
     walk_h, walk_unc, strides, flexion = {}, {}, [], None
@@ -429,19 +455,20 @@ def _leg(side, segs, t, gyro, accel, gyro_g, g_frames, result, walking, abductio
     if abd is None:
         return walk_h, walk_unc, {s: METHOD_STANDING_WALKING for s in segs}, strides, flexion
     abd_h = _leg_from_abduction(side, segs, t, gyro, accel, g_frames, result, abd, th)
-    heads, unc, methods = _thesis_leg(side, segs, walk_h, walk_unc, abd_h, result, th)
+    heads, unc, methods = _thesis_leg(side, segs, walk_h, walk_unc, abd_h, result, th, links)
     return heads, unc, methods, strides, flexion
 
 
-def _thesis_leg(side, segs, walk_h, walk_unc, abd_h, result, th):
+def _thesis_leg(side, segs, walk_h, walk_unc, abd_h, result, th, links):
     """The thesis's leg: its shape from the abduction, its forward direction from walking and the abduction.
 
     In the abduction the straight leg turns as one piece, so the headings of shank and foot
     relative to the thigh (eqs. 14-15) are exact to a fraction of a degree; the abduction's own
     axis is tilted by the hip flexion mixed into it (σ ``abduction_axis_sd_deg``), and tells
     forward without doubt. The leg's common heading is the weighted mean of the thigh's and
-    shank's walking axes (less their relative headings) and the abduction axis; the foot's
-    walking estimate carries the foot's own turn-out in gait, so it counts only alone."""
+    shank's walking axes (less their relative headings), the abduction axis and the foot's
+    stride link (:func:`calibration.gait_ties.foot_stride_link`); the foot's walking estimate
+    carries the foot's own turn-out in gait, so it counts only alone."""
     thigh = f"thigh_{side}"
     ref = thigh if thigh in abd_h else segs[0]
     delta = {s: an._wrap(abd_h[s] - abd_h[ref]) for s in segs}
@@ -455,6 +482,12 @@ def _thesis_leg(side, segs, walk_h, walk_unc, abd_h, result, th):
         result.quality[s]["walking_abduction_disagreement_deg"] = float(np.degrees(abs(an._wrap(h_w - abd_h[s]))))
         heads.append(an._wrap(h_w - delta[s]))
         weights.append(walk_unc[s] ** -2)
+    linked = [s for s in segs if s in links]
+    for s in linked:
+        heads.append(an._wrap(links[s][0] - delta[s]))
+        weights.append(links[s][1] ** -2)
+    for s in segs if linked else ():
+        result.quality[s]["heading_from"] = "abduction + walking axes + the foot's strides against the pelvis"
     common = an._weighted_heading(heads, weights)
     unc = float(np.sum(weights) ** -0.5)
     return ({s: an._wrap(common + delta[s]) for s in segs}, {s: unc for s in segs},
@@ -510,6 +543,7 @@ def _leg_from_walking(side, segs, t, gyro, accel, bias, g_frames, gyro_g, walkin
                 quality[s]["heading_from"] = "walking axis"
                 continue
             quality[s].update({f"walking_zupt_{k}": v for k, v in m.items()})
+            quality[s]["heading_from"] = "direction of its strides"
             heads[s], unc[s] = h, u
         quality[s].update({"walking_strides_used": axes[s].strides_used,
                            "walking_strides_found": axes[s].strides_found,

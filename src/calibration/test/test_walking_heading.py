@@ -124,16 +124,18 @@ def test_legs_with_a_coupled_knee_are_calibrated_at_extension_and_joined_at_the_
     """Simulated subjects with gait realism (tibial rotation and varus coupled to knee flexion, soft
     tissue, impacts, curved path). The shanks' pooled walking axes are turned by the coupled
     rotation, the axes at knee extension much less; the knee and ankle ties then join each leg,
-    and every leg segment ends within 5° of its true heading, within its stated uncertainty
-    (subject 7's left shank and foot are 6.6° and 7.1° off from their own axes alone, 4.0° and
-    4.5° joined)."""
+    each foot's strides link it to the pelvis, and every leg segment ends within 2.5° of its
+    true heading, within its stated uncertainty (subject 7's left shank and foot are 6.6° and
+    7.1° off from their own axes alone, 4.0° and 4.5° joined by the ties alone, 0.4° and 0.6°
+    with the link)."""
     session = _realistic(seed)
     cal = calibrate_recording(session.t, session.gyro, session.accel, SEGMENTS)
     err = _errors(cal, session)
     for seg in ("shank_r", "shank_l", "foot_r", "foot_l", "thigh_r", "thigh_l"):
         assert cal.method[seg] == METHOD_STANDING_WALKING
-        assert cal.quality[seg]["heading_from"] == "walking axis at knee extension + joint ties", seg
-        assert err[seg] < 5.0, (seg, err[seg])
+        assert cal.quality[seg]["heading_from"] == ("walking axis at knee extension + joint ties + "
+                                                    "the foot's strides against the pelvis"), seg
+        assert err[seg] < 2.5, (seg, err[seg])
         assert err[seg] < 2.5 * cal.uncertainty_deg[seg], (seg, err[seg], cal.uncertainty_deg[seg])
     for seg in ("shank_r", "shank_l"):
         assert _turned_error(cal, session, seg, "walking_axis_heading_deg") > err[seg] + 3.0, seg
@@ -142,6 +144,8 @@ def test_legs_with_a_coupled_knee_are_calibrated_at_extension_and_joined_at_the_
         joint = "knee" if seg.startswith("shank") else "ankle"
         assert q[f"walking_{joint}_tie_uncertainty_deg"] < 5.0
         assert 0.0 < q[f"walking_{joint}_tie_residual_m_s2"] < 3.0
+    for seg in ("foot_r", "foot_l"):
+        assert cal.quality[seg]["walking_stride_link_strides_before_turn"] >= 3
     if seed == 7:
         assert max(_turned_error(cal, session, s, "walking_own_heading_deg") for s in ("shank_l", "foot_l")) > 5.0
 
