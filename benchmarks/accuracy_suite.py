@@ -107,7 +107,7 @@ def thesis_angles(t, streams_min_max, segments):
 
 
 def run_subject(seed: int, segments: tuple, walk_s: float, study_dir: str, thesis_dir: str = "",
-                realism: str = "off", protocol: str = "full", walkway_m=None) -> dict:
+                realism: str = "off", protocol: str = "full", walkway_m=None, smooth: bool = False) -> dict:
     from calibration.sensor_model import calibrate_board
     from imu_driver.simulation import write_ground_truth_csv
     from validation.pipeline import run_pipeline
@@ -143,7 +143,8 @@ def run_subject(seed: int, segments: tuple, walk_s: float, study_dir: str, thesi
         keep = stamps >= BASE_STAMP_NS * 1e-9 + session.phase("walk").start_s
         np.savetxt(ref, np.column_stack([stamps[keep]] + [cols[n][keep] for n in cols]), delimiter=",",
                    header=",".join(["stamp"] + list(cols)), comments="", fmt="%.9f")
-    res = run_pipeline(raw, csv_path=os.path.join(trial, "estimate.csv"))
+    from validation.pipeline_config import PipelineConfig
+    res = run_pipeline(raw, csv_path=os.path.join(trial, "estimate.csv"), config=PipelineConfig(smooth=smooth))
     # Estimate and truth share the simulated rig's clock: only filter delays separate them,
     # so the lag search is bounded (gait is periodic: an unbounded search may lock on a stride).
     with open(os.path.join(trial, "compare.yaml"), "w") as fh:
@@ -371,6 +372,8 @@ def main() -> int:
     ap.add_argument("--walkway", type=float, default=None,
                     help="straight walking between turns, m (default: each subject's own, 8-12 m); "
                          "--walk 10 --walkway 4 is a short lab recording: 4-5 strides per leg, a 180° turn")
+    ap.add_argument("--smooth", action="store_true",
+                    help="reprocess with the offline smoother (reprocess --smooth) instead of the causal EKF")
     ap.add_argument("--no-thesis", action="store_true",
                     help="skip the side-by-side row of the thesis's algorithm as published")
     args = ap.parse_args()
@@ -390,6 +393,8 @@ def main() -> int:
     live = args.mode == "live"
     if live and args.walkway is not None:
         ap.error("--walkway: reprocess mode only")
+    if live and args.smooth:
+        ap.error("--smooth: reprocess mode only")
     if live:
         args.no_thesis = True
     if args.protocol != "full":
@@ -414,7 +419,7 @@ def main() -> int:
                                 args.realism): s for s in seeds}
         else:
             futs = {pool.submit(run_subject, s, segments, args.walk, study_dir, thesis_dir, args.realism,
-                                args.protocol, args.walkway): s
+                                args.protocol, args.walkway, args.smooth): s
                     for s in seeds}
         for k, fut in enumerate(as_completed(futs), 1):
             s = futs[fut]
@@ -437,7 +442,8 @@ def main() -> int:
     print(f"\naccuracy over {n_ok} of {len(seeds)} simulated subjects (seeds {seeds[0]}..{seeds[-1]}), "
           f"{args.walk:g} s walking each" + (f" ({args.walkway:g} m between turns)" if args.walkway else "")
           + f", segments {', '.join(segments)}"
-          + (f", realism {realism.describe()}" if realism.enabled else "") + f"; {time.monotonic() - t0:.0f} s wall")
+          + (f", realism {realism.describe()}" if realism.enabled else "")
+          + (", offline smoother" if args.smooth else "") + f"; {time.monotonic() - t0:.0f} s wall")
     if live:
         print("\n== marcha, live graph (validation demo: virtual CAN, bridges, calibration, EKFs, joint angles, "
               "recorder; real time) ==")
@@ -458,6 +464,7 @@ def main() -> int:
         print(f"subject {s}: not scored: {why}")
     with open(os.path.join(os.path.abspath(args.out), "accuracy_suite.json"), "w") as fh:
         json.dump({"mode": args.mode, "walk_s": args.walk, "walkway_m": args.walkway, "realism": realism.describe(),
+                   "smooth": args.smooth,
                    "seeds": seeds,
                    "failed": failed, "per_joint": per,
                    "thesis_per_joint": thesis, "hip3d_rmse_per_minute": hip3d, "protocol": args.protocol,
