@@ -466,22 +466,29 @@ def _thesis_leg(side, segs, walk_h, walk_unc, abd_h, result, th, links):
     relative to the thigh (eqs. 14-15) are exact to a fraction of a degree; the abduction's own
     axis is tilted by the hip flexion mixed into it (σ ``abduction_axis_sd_deg``), and tells
     forward without doubt. The leg's common heading is the weighted mean of the thigh's and
-    shank's walking axes (less their relative headings), the abduction axis and the foot's
-    stride link (:func:`calibration.gait_ties.foot_stride_link`); the foot's walking estimate
-    carries the foot's own turn-out in gait, so it counts only alone."""
+    shank's walking axes (less their relative headings; together one estimate, with the leg's
+    common error in gait), the abduction axis and the foot's stride link
+    (:func:`calibration.gait_ties.foot_stride_link`); the foot's walking estimate carries the
+    foot's own turn-out in gait, so it counts only alone."""
     thigh = f"thigh_{side}"
     ref = thigh if thigh in abd_h else segs[0]
     delta = {s: an._wrap(abd_h[s] - abd_h[ref]) for s in segs}
     walkers = [s for s in segs if s in walk_h and not s.startswith("foot")] or [s for s in segs if s in walk_h]
     heads, weights = [abd_h[ref]], [th.abduction_axis_sd_deg ** -2]
+    walk_heads, walk_weights = [], []
     for s in walkers:
         h_w = walk_h[s]
         if abs(an._wrap(h_w - abd_h[s])) > np.pi / 2:   # the abduction's sign prevails
             h_w = an._wrap(h_w + np.pi)
             result.quality[s]["walking_sign_from"] = "abduction"
         result.quality[s]["walking_abduction_disagreement_deg"] = float(np.degrees(abs(an._wrap(h_w - abd_h[s]))))
-        heads.append(an._wrap(h_w - delta[s]))
-        weights.append(walk_unc[s] ** -2)
+        walk_heads.append(an._wrap(h_w - delta[s]))
+        walk_weights.append(walk_unc[s] ** -2)
+    if walk_heads:
+        # The walking axes share the leg's mean axial rotation in gait: one estimate, its σ
+        # widened by that common error (as in the joined legs' fit).
+        heads.append(an._weighted_heading(walk_heads, walk_weights))
+        weights.append(1.0 / (1.0 / float(np.sum(walk_weights)) + TieThresholds().own_common_sd_deg ** 2))
     linked = [s for s in segs if s in links]
     for s in linked:
         heads.append(an._wrap(links[s][0] - delta[s]))
