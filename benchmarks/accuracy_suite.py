@@ -107,7 +107,8 @@ def thesis_angles(t, streams_min_max, segments):
 
 
 def run_subject(seed: int, segments: tuple, walk_s: float, study_dir: str, thesis_dir: str = "",
-                realism: str = "off", protocol: str = "full", walkway_m=None, smooth: bool = False) -> dict:
+                realism: str = "off", protocol: str = "full", walkway_m=None, smooth: bool = False,
+                rate_hz: float = 100.0) -> dict:
     from calibration.sensor_model import calibrate_board
     from imu_driver.simulation import write_ground_truth_csv
     from validation.pipeline import run_pipeline
@@ -117,7 +118,8 @@ def run_subject(seed: int, segments: tuple, walk_s: float, study_dir: str, thesi
     from calibration.sensor_model import fit_min_max
 
     from imu_driver.simulation.realism import GaitRealism
-    session, streams, model = simulated_raw_streams(seed, segments, walk_s, calibrated=False, return_model=True,
+    session, streams, model = simulated_raw_streams(seed, segments, walk_s, rate_hz=rate_hz, calibrated=False,
+                                                    return_model=True,
                                                     realism=GaitRealism.parse(realism), protocol=protocol,
                                                     walkway_m=walkway_m)
     nominal = dict(streams)
@@ -372,6 +374,8 @@ def main() -> int:
     ap.add_argument("--walkway", type=float, default=None,
                     help="straight walking between turns, m (default: each subject's own, 8-12 m); "
                          "--walk 10 --walkway 4 is a short lab recording: 4-5 strides per leg, a 180° turn")
+    ap.add_argument("--rate", type=float, default=100.0,
+                    help="the simulated boards' sample rate, Hz (reprocess mode)")
     ap.add_argument("--smooth", action="store_true",
                     help="reprocess with the offline smoother (reprocess --smooth) instead of the causal EKF")
     ap.add_argument("--no-thesis", action="store_true",
@@ -395,6 +399,8 @@ def main() -> int:
         ap.error("--walkway: reprocess mode only")
     if live and args.smooth:
         ap.error("--smooth: reprocess mode only")
+    if live and args.rate != 100.0:
+        ap.error("--rate: reprocess mode only")
     if live:
         args.no_thesis = True
     if args.protocol != "full":
@@ -419,7 +425,7 @@ def main() -> int:
                                 args.realism): s for s in seeds}
         else:
             futs = {pool.submit(run_subject, s, segments, args.walk, study_dir, thesis_dir, args.realism,
-                                args.protocol, args.walkway, args.smooth): s
+                                args.protocol, args.walkway, args.smooth, args.rate): s
                     for s in seeds}
         for k, fut in enumerate(as_completed(futs), 1):
             s = futs[fut]
@@ -443,7 +449,8 @@ def main() -> int:
           f"{args.walk:g} s walking each" + (f" ({args.walkway:g} m between turns)" if args.walkway else "")
           + f", segments {', '.join(segments)}"
           + (f", realism {realism.describe()}" if realism.enabled else "")
-          + (", offline smoother" if args.smooth else "") + f"; {time.monotonic() - t0:.0f} s wall")
+          + (", offline smoother" if args.smooth else "") + (f", {args.rate:g} Hz" if args.rate != 100.0 else "")
+          + f"; {time.monotonic() - t0:.0f} s wall")
     if live:
         print("\n== marcha, live graph (validation demo: virtual CAN, bridges, calibration, EKFs, joint angles, "
               "recorder; real time) ==")
@@ -464,7 +471,7 @@ def main() -> int:
         print(f"subject {s}: not scored: {why}")
     with open(os.path.join(os.path.abspath(args.out), "accuracy_suite.json"), "w") as fh:
         json.dump({"mode": args.mode, "walk_s": args.walk, "walkway_m": args.walkway, "realism": realism.describe(),
-                   "smooth": args.smooth,
+                   "smooth": args.smooth, "rate_hz": args.rate,
                    "seeds": seeds,
                    "failed": failed, "per_joint": per,
                    "thesis_per_joint": thesis, "hip3d_rmse_per_minute": hip3d, "protocol": args.protocol,
