@@ -1,11 +1,13 @@
-"""One leg's walking headings joined across the knee and ankle (:mod:`calibration.joint_constraint`).
+"""One leg's walking headings joined across the knee and ankle (:mod:`calibration.joint_constraint`)
+and to the pelvis by its foot's strides (:mod:`calibration.stride_link`).
 
 Plain numpy/scipy, no ROS; a step of the standing + walking calibration
-(:mod:`calibration.recording_calibration`). Each sensor's tilt is tracked through the
+(:mod:`calibration.recording_calibration`). Each sensor's orientation is tracked through the
 recording by the EKF core (:mod:`ekf_fusion.filter`, the filter the EKF node runs, with its
-defaults); the knee ties thigh to shank, the ankle shank to foot, and the leg's headings are
-the weighted least-squares fit of the own estimates and the ties
-(:func:`calibration.joint_constraint.fuse_leg_headings`).
+defaults); the knee ties thigh to shank, the ankle shank to foot, the foot's strides against
+the pelvis's yaw give the foot's standing heading, and the leg's headings are the
+generalised least-squares fit of the own estimates (sharing one error from gait), the ties
+and the link (:func:`calibration.joint_constraint.fuse_leg_headings`).
 """
 from __future__ import annotations
 
