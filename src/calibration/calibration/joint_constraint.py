@@ -213,7 +213,7 @@ def standing_relative_heading(tie: JointTie, world_yaw_of_g_proximal: float, wor
 
 
 def fuse_leg_headings(chain, heads, unc_deg, ties, links=None, common_sd_deg: float = 0.0) -> tuple:
-    """Combine one leg's own walking headings with the joint ties by weighted least squares.
+    """Combine one leg's own walking headings with the joint ties and links by generalised least squares.
 
     Unknowns: the headings of the segments in ``chain`` (proximal to distal). Measurements:
     each segment's own heading (σ its stated uncertainty), per tie the difference of two
