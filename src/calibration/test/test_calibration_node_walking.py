@@ -88,7 +88,8 @@ def test_standing_then_walking_calibrates_live(ros, tmp_path):
     for s in SEGS:
         inc, head = inclination_heading_error_deg(quaternion_msg_to_rotation(got[s].transform.rotation),
                                                   session.mounting[s])
-        assert inc < 1.5 and head < (11.0 if s.startswith("foot") else 7.0), (s, inc, head)
+        # within the standing + walking floor (< 5°): the foot linked to the pelvis by its strides
+        assert inc < 1.5 and head < 5.0, (s, inc, head)
     assert spin_until(executor, lambda: statuses and statuses[-1]["state"] == "calibrated", 5.0)
     last = statuses[-1]
     assert set(last["method"].values()) == {"standing_walking"}
