@@ -19,7 +19,7 @@ from marcha_common.rotations import rotation_from_wxyz
 
 from .gait_progression import foot_stances
 from .joint_constraint import fuse_leg_headings, joint_tie, standing_relative_heading
-from .stride_link import foot_heading_from_strides
+from .stride_link import foot_heading_from_strides, yaw_of_g
 
 __all__ = ["TieThresholds", "sensor_worlds", "tie_leg", "foot_stride_link"]
 
@@ -63,12 +63,6 @@ def sensor_worlds(t, gyro, accel, segments) -> dict:
             mats[ok] = rotation_from_wxyz(q[ok]).as_matrix()
         out[s] = mats
     return out
-
-
-def _world_yaw_of_g(r_world_sensor, q_g_sensor) -> float:
-    """Yaw (rad) of ``G``'s x axis in the filter world: ``R_W_sensor · q_G_sensor⁻¹`` is a yaw."""
-    m = r_world_sensor @ q_g_sensor.inv().as_matrix()
-    return float(np.arctan2(m[1, 0], m[0, 0]))
 
 
 def _usable(tie, th: TieThresholds) -> bool:
@@ -148,8 +142,8 @@ def tie_leg(side, segs, t, gyro, accel, bias, g_frames, worlds, reference_index,
         ref_p, ref_d = worlds[prox][reference_index], worlds[dist][reference_index]
         if not (np.all(np.isfinite(ref_p)) and np.all(np.isfinite(ref_d))):
             continue
-        rel = standing_relative_heading(tie, _world_yaw_of_g(ref_p, g_frames[prox]),
-                                        _world_yaw_of_g(ref_d, g_frames[dist]))
+        rel = standing_relative_heading(tie, float(yaw_of_g(ref_p, g_frames[prox])),
+                                        float(yaw_of_g(ref_d, g_frames[dist])))
         sd = float(np.hypot(tie.spread_deg, th.heading_floor_deg))
         ties[(prox, dist)] = (rel, sd)
         quality[dist].update({f"walking_{joint}_tie_relative_heading_deg": float(np.degrees(rel)),

@@ -331,9 +331,9 @@ def _foot_links(t, gyro, accel, segments, g_frames, result, walking, ref, stop, 
     links = {}
     for side in ("r", "l"):
         segs = [s for s in segments if side_of(s) == side]
-        c = {s: gyro[s][:stop] for s in segs}, {s: accel[s][:stop] for s in segs}
-        links.update(foot_stride_link(side, segs, t[:stop], *c, result.gyro_bias, g_frames, worlds, ref, usable,
-                                      turn, result.quality))
+        gyro_c, accel_c = {s: gyro[s][:stop] for s in segs}, {s: accel[s][:stop] for s in segs}
+        links.update(foot_stride_link(side, segs, t[:stop], gyro_c, accel_c, result.gyro_bias, g_frames, worlds, ref,
+                                      usable, turn, result.quality))
     return links
 
 

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import cumulative_trapezoid
 
-__all__ = ["StrideLinkThresholds", "StrideLink", "foot_heading_from_strides"]
+from .gait_walking import Z
 
-Z = np.array([0.0, 0.0, 1.0])
+__all__ = ["StrideLinkThresholds", "StrideLink", "foot_heading_from_strides", "yaw_of_g"]
 
 
 @dataclass(frozen=True)
@@ -54,8 +54,10 @@ class StrideLink:
     spread_deg: float
 
 
-def _yaw_of_g(r_world_sensor, q_g_sensor):
-    """Yaw (rad) of ``G``'s x axis in the filter world, per sample: ``R_W_sensor · q_G_sensor⁻¹``."""
+def yaw_of_g(r_world_sensor, q_g_sensor):
+    """Yaw (rad) of ``G``'s x axis in the filter world: ``R_W_sensor · q_G_sensor⁻¹`` is a yaw.
+
+    ``r_world_sensor`` (3, 3) or (M, 3, 3); returns a float array of shape () or (M,)."""
     m = r_world_sensor @ q_g_sensor.inv().as_matrix()
     return np.arctan2(m[..., 1, 0], m[..., 0, 0])
 
@@ -100,8 +102,8 @@ def foot_heading_from_strides(t, accel_foot, world_foot, world_pelvis, g_foot, g
     StrideLink or None
         None with fewer than ``min_strides`` usable strides, or no filter at the standing instant.
     """
-    alpha_f = _yaw_of_g(world_foot[reference_index], g_foot)
-    alpha_p = _yaw_of_g(world_pelvis[reference_index], g_pelvis)
+    alpha_f = yaw_of_g(world_foot[reference_index], g_foot)
+    alpha_p = yaw_of_g(world_pelvis[reference_index], g_pelvis)
     if not (np.isfinite(alpha_f) and np.isfinite(alpha_p)):
         return None
     starts = np.flatnonzero(np.diff(turn.astype(np.int8)) == 1) + 1    # each turn's first sample
@@ -118,7 +120,7 @@ def foot_heading_from_strides(t, accel_foot, world_foot, world_pelvis, g_foot, g
             continue
         d = _stride_displacement(t, accel_foot, world_foot, a0, a1, i, j)
         theta = np.arctan2(d[1], d[0]) - alpha_f
-        turned = np.angle(np.mean(np.exp(1j * (_yaw_of_g(world_pelvis[sl], g_pelvis) - alpha_p))))
+        turned = np.angle(np.mean(np.exp(1j * (yaw_of_g(world_pelvis[sl], g_pelvis) - alpha_p))))
         passed = int(np.count_nonzero((starts > reference_index) & (starts < i)))
         rows.append((float(np.angle(np.exp(1j * (theta - turned)))), float(np.hypot(d[0], d[1])), passed))
     if not rows:
